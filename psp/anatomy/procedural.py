@@ -1,0 +1,540 @@
+"""Procedural lumbar vertebrae with their surroundings, as label grids (SPEC sections 1, 13).
+
+``make_vertebra(human, level)`` builds one uint8 label grid around one lumbar level in the
+world frame W (+x patient's left, +y anterior, +z cranial, mm). The vertebra is placed with
+its mid-sagittal plane at x = 0, the posterior wall of its body at y = 0 and its mid-height
+at z = 0; the patient lies prone and the drill starts in the air behind the back (-y).
+
+Construction (every primitive is an implicit inequality evaluated only inside its own
+bounding box, so a 0.5 mm grid costs a few hundred ms):
+- soft tissue is the same on every axial slice of one level, so it is a 2-D (x, y) map
+  broadcast along z: air behind the skin, subcutaneous fat and skin (free), paraspinal
+  muscles (erector spinae / multifidus, preserve) between the skin side and the plane of the
+  transverse processes, psoas and quadratus lumborum (preserve), the aorta / vena cava or
+  iliac vessels and the viscera in front of them (no-go).
+- discs above and below (preserve) and the neighbouring bodies' endplates.
+- bone = union of the body (superelliptic section, waist, concave endplates), two pedicle
+  tubes (elliptic section of the level's width and height, tilted by the transverse angle,
+  flaring towards both ends), the articular pillars where the drill enters, laminae,
+  spinous process, transverse processes, superior and inferior articular processes and the
+  neighbours' articular processes that meet them.
+- no-go is cut out of everything: the canal (dura, cord / cauda equina and epidural space,
+  every z) and the two exiting nerve roots under each pedicle.
+- cortex = bone voxels within ``cortex_mm`` of non-bone (a binary erosion with a ball), the
+  rest of the bone is cancellous; outside the grid counts as non-bone, so every cancellous
+  voxel has bone as its 6 neighbours.
+Precedence: no-go > cortical > cancellous > preserve > free > air.
+
+The pedicle is placed against the canal: its medial wall is tangent to the canal's
+elliptic outline at the point where the outline runs parallel to the pedicle axis, so the
+canal lies directly medial to the pedicle without cutting into its isthmus.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import ndimage
+
+from psp.anatomy.grid import LabelGrid
+from psp.anatomy.humans import _SCALED, HumanParams, LevelMorphometry, load_human
+from psp.anatomy.instance import LEVELS, VertebraAnatomy
+from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, FREE, NOGO, PRESERVE
+
+# Bump whenever the geometry changes: the cache keys on it.
+GENERATOR_VERSION = "procedural-1"
+
+AIR_BEHIND_SKIN_MM = 20.0  # air between the grid's posterior face and the skin
+FRONT_OF_VESSELS_MM = 30.0  # tissue kept in front of the great vessels
+NEIGHBOUR_BODY_MM = 4.0  # slab of the neighbouring vertebral bodies kept beyond each disc
+MIN_HALF_WIDTH_MM = 70.0  # lateral half-extent of the grid (more where the pedicle axis needs it)
+ROOT_RADIUS_MM = 2.5  # exiting nerve root (ganglion about 5 mm across)
+PREVERTEBRAL_MM = 2.0  # anterior longitudinal ligament + fat between the body and the vessels
+
+
+# ----------------------------------------------------------------------------- geometry
+
+@dataclass(frozen=True)
+class Landmarks:
+    """Key points of one built vertebra (W frame, mm), stored in ``meta['landmarks']``.
+
+    Attributes:
+        isthmus: {side: [x, y, z]} centre of the pedicle isthmus.
+        axis: {side: [ux, uy, uz]} unit pedicle axis, pointing anterior and medial.
+        canal_center_y, canal_half_width, canal_half_depth: the canal's elliptic outline.
+        pedicle_z: z of the pedicle axes.
+        lamina_back_y: posterior surface of the lamina at the midline.
+        body_front_y: anterior surface of the body at the midline.
+    """
+
+    isthmus: dict
+    axis: dict
+    canal_center_y: float
+    canal_half_width: float
+    canal_half_depth: float
+    pedicle_z: float
+    lamina_back_y: float
+    body_front_y: float
+
+
+class _Geo:
+    """Derived positions of one level (all mm, W frame)."""
+
+    def __init__(self, m: LevelMorphometry, human: HumanParams):
+        self.m = m
+        s = human.scale
+        self.scale = s
+        self.a = m.body_width_mm / 2.0
+        self.b = m.body_depth_mm / 2.0
+        self.hb = m.body_height_mm / 2.0
+        self.cw = m.canal_width_mm / 2.0
+        self.cd = m.canal_depth_mm / 2.0
+        self.yc = -self.cd  # canal's anterior edge touches the body's posterior wall (y = 0)
+        self.tl = m.lamina_thickness_mm
+        self.y_lb = self.yc - self.cd - self.tl  # posterior lamina surface at the midline
+        self.theta = math.radians(m.transverse_deg)
+        self.pw = m.pedicle_width_mm
+        self.ph = m.pedicle_height_mm
+        # pedicles join the upper part of the body: top of the isthmus 2 mm below the endplate
+        self.zp = max(-self.hb + self.ph / 2.0, self.hb - 2.0 * s - self.ph / 2.0)
+        # Tangent point of the medial pedicle wall on the canal ellipse (x = cw cos t,
+        # y = yc + cd sin t): the outline's slope dx/dy = -(cw/cd) tan t equals the wall's -tan(theta).
+        t = math.atan(self.cd / self.cw * math.tan(self.theta))
+        tx, ty = self.cw * math.cos(t), self.yc + self.cd * math.sin(t)
+        self.isthmus = {}
+        self.u = {}
+        self.n = {}
+        for side, sg in (("left", 1.0), ("right", -1.0)):
+            u = np.array([-sg * math.sin(self.theta), math.cos(self.theta), 0.0])  # anterior-medial
+            n = np.array([sg * math.cos(self.theta), math.sin(self.theta), 0.0])  # lateral normal
+            c = np.array([sg * tx, ty, self.zp]) + 0.5 * self.pw * n
+            self.isthmus[side], self.u[side], self.n[side] = c, u, n
+        cy = self.isthmus["left"][1]
+        # articular pillar: the bony mass behind the isthmus, from the isthmus to the lamina's back
+        self.pillar_len = max(4.0, cy - (self.y_lb - 1.0 * s)) / math.cos(self.theta)
+        # vessels in front of the body: (x, y, rx, ry) ellipses
+        self.vessels = _vessels(m.level, self.a, m.body_depth_mm, s)
+        self.vessel_front = max(v[1] + v[3] for v in self.vessels)
+        # muscle and skin lines
+        self.muscle_depth = m.muscle_depth_mm
+        self.fat = m.fat_mm
+        self.x_mc, self.x_mw = 25.0 * s, 48.0 * s  # erector spinae: peak at |x| = x_mc, half-width x_mw
+        self.torso_r = 160.0 * s * math.sqrt(max(human.bmi, 15.0) / 22.0)
+        self.y_tp_front = cy + 4.0 * s  # anterior face of the transverse-process plane
+
+    def muscle_back(self, x: np.ndarray) -> np.ndarray:
+        """y of the posterior (skin-side) surface of the paraspinal muscles. float[...] -> float[...]."""
+        q = 1.0 - ((np.abs(x) - self.x_mc) / self.x_mw) ** 2
+        prof = np.sqrt(np.clip(q, 0.0, 1.0))
+        return self.y_lb - self.muscle_depth * prof
+
+    def skin(self, x: np.ndarray) -> np.ndarray:
+        """y of the skin; the back curves forward laterally (torso radius torso_r)."""
+        return self.muscle_back(x) - self.fat + x**2 / (2.0 * self.torso_r)
+
+
+def _vessels(level: str, a: float, depth: float, s: float) -> list[tuple[float, float, float, float]]:
+    """Great vessels in front of the body: (x, y, rx, ry) mm. Aorta left (+x), cava right.
+
+    The aorta divides at L4 and the cava forms at L5, so L5 carries the common iliac
+    arteries (in front) and veins (behind them, against the body).
+    """
+    y0 = depth + PREVERTEBRAL_MM
+    if level in ("L1", "L2", "L3"):
+        ra = 10.5 * s
+        rv = (12.0 * s, 9.0 * s)
+        return [(0.35 * a, y0 + ra, ra, ra), (-0.75 * a, y0 + rv[1], rv[0], rv[1])]
+    if level == "L4":
+        ra = 9.5 * s
+        rv = (12.5 * s, 9.0 * s)
+        return [(0.25 * a, y0 + ra, ra, ra), (-0.6 * a, y0 + rv[1], rv[0], rv[1])]
+    ria, riv = 5.5 * s, 6.5 * s  # common iliac artery / vein radii
+    return [
+        (0.55 * a, y0 + 2 * riv + ria, ria, ria), (-0.55 * a, y0 + 2 * riv + ria, ria, ria),
+        (0.75 * a, y0 + riv, riv, riv), (-0.75 * a, y0 + riv, riv, riv),
+    ]
+
+
+# ----------------------------------------------------------------------------- grid helpers
+
+class _Axes:
+    """Voxel-centre coordinates of the grid along x, y, z (float64[X], [Y], [Z])."""
+
+    def __init__(self, origin: np.ndarray, shape: tuple[int, int, int], spacing: float):
+        self.origin, self.shape, self.h = origin, shape, spacing
+        self.c = [origin[i] + spacing * np.arange(shape[i]) for i in range(3)]
+
+    def box(self, lo: Sequence[float], hi: Sequence[float]):
+        """Index slices and broadcastable coordinates of the voxels whose centres lie in [lo, hi].
+
+        Returns (slices, (X[:,1,1], Y[1,:,1], Z[1,1,:])) or None when the box misses the grid.
+        """
+        sl, co = [], []
+        for i in range(3):
+            i0 = max(0, int(math.ceil((lo[i] - self.origin[i]) / self.h - 1e-9)))
+            i1 = min(self.shape[i], int(math.floor((hi[i] - self.origin[i]) / self.h + 1e-9)) + 1)
+            if i1 <= i0:
+                return None
+            sl.append(slice(i0, i1))
+            shp = [1, 1, 1]
+            shp[i] = i1 - i0
+            co.append(self.c[i][i0:i1].reshape(shp))
+        return tuple(sl), tuple(co)
+
+
+def _paint(mask: np.ndarray, axes: _Axes, lo, hi, fn) -> None:
+    """mask[box] |= fn(X, Y, Z) over the bounding box [lo, hi] (world mm) only."""
+    b = axes.box(lo, hi)
+    if b is None:
+        return
+    sl, (x, y, z) = b
+    mask[sl] |= np.broadcast_to(fn(x, y, z), mask[sl].shape)
+
+
+def _superellipsoid(center, frame, semi, p: float = 2.0):
+    """Inside test of |l1/s1|^p + |l2/s2|^p + |l3/s3|^p <= 1, l = frame^T (q - center).
+
+    frame: float[3, 3] with the local axes as columns. Returns (fn, lo, hi) with a
+    conservative world bounding box.
+    """
+    c = np.asarray(center, float)
+    f = np.asarray(frame, float)
+    sm = np.asarray(semi, float)
+    ext = np.abs(f) @ sm  # half-extent of the oriented box along each world axis
+
+    def fn(x, y, z):
+        acc = 0.0
+        for k in range(3):
+            lk = (x - c[0]) * f[0, k] + (y - c[1]) * f[1, k] + (z - c[2]) * f[2, k]
+            acc = acc + np.abs(lk / sm[k]) ** p
+        return acc <= 1.0
+
+    return fn, c - ext, c + ext
+
+
+def _capsule(p0, p1, r: float):
+    """Points within r of the segment p0-p1. Returns (fn, lo, hi)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = p1 - p0
+    dd = float(d @ d)
+
+    def fn(x, y, z):
+        t = ((x - p0[0]) * d[0] + (y - p0[1]) * d[1] + (z - p0[2]) * d[2]) / dd
+        t = np.clip(t, 0.0, 1.0)
+        return (x - p0[0] - t * d[0]) ** 2 + (y - p0[1] - t * d[1]) ** 2 + (z - p0[2] - t * d[2]) ** 2 <= r * r
+
+    return fn, np.minimum(p0, p1) - r, np.maximum(p0, p1) + r
+
+
+# ----------------------------------------------------------------------------- the builder
+
+def _jitter(m: LevelMorphometry, human: HumanParams, seed: int) -> LevelMorphometry:
+    """Seed 0: nominal. Other seeds: every length times (1 + sd * N(0,1) clipped to +-2 sd),
+    the transverse angle plus sd * 10 deg * N(0,1); reproducible per (human, level, seed)."""
+    if seed == 0 or human.jitter_sd == 0.0:
+        return m
+    key = [seed, int(m.level[1])] + [ord(ch) for ch in human.name]
+    rng = np.random.default_rng(key)
+    sd = human.jitter_sd
+    fields = list(_SCALED) + ["muscle_depth_mm", "fat_mm", "cortex_mm"]
+    g = np.clip(rng.standard_normal(len(fields) + 1), -2.0, 2.0)
+    new = {f: getattr(m, f) * (1.0 + sd * g[i]) for i, f in enumerate(fields)}
+    new["transverse_deg"] = max(0.0, m.transverse_deg + sd * 10.0 * g[-1])
+    out = replace(m, **new)
+    out.validate(f"human {human.name!r} (seed {seed})")
+    return out
+
+
+def _soft_tissue_2d(geo: _Geo, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Labels of one axial slice (air, free, preserve, vessels / viscera no-go) and the canal.
+
+    Returns (labels uint8[X, Y], canal bool[X, Y]).
+    """
+    m, s = geo.m, geo.scale
+    x = xs[:, None]
+    y = ys[None, :]
+    lab = np.where(y >= geo.skin(x), FREE, AIR).astype(np.uint8)
+    # paraspinal muscles: from the skin-side surface to the transverse-process plane, split
+    # at the midline by the supra/interspinous ligaments (free)
+    muscle = (y >= geo.muscle_back(x)) & (y <= geo.y_tp_front) & (np.abs(x) >= 1.5 * s)
+    muscle &= np.abs(x) <= geo.x_mc + geo.x_mw
+    # psoas beside the body, growing caudally; quadratus lumborum lateral to it (L1-L4)
+    rp = m.psoas_radius_mm
+    psx = geo.a + 0.7 * rp
+    psoas = ((np.abs(x) - psx) / rp) ** 2 + ((y - 0.45 * m.body_depth_mm) / (1.1 * rp)) ** 2 <= 1.0
+    lab[muscle | psoas] = PRESERVE
+    if m.level != "L5":
+        ql = ((np.abs(x) - (psx + rp + 14.0 * s)) / (13.0 * s)) ** 2 + ((y - geo.y_tp_front - 7.0 * s) / (6.0 * s)) ** 2 <= 1.0
+        lab[ql] = PRESERVE
+    nogo = np.zeros(lab.shape, bool)
+    for vx, vy, rx, ry in geo.vessels:
+        nogo |= ((x - vx) / rx) ** 2 + ((y - vy) / ry) ** 2 <= 1.0
+    # viscera (bowel, peritoneal contents) in front of the vessels, across the midline region
+    nogo |= (y >= geo.vessel_front + 3.0 * s) & (np.abs(x) <= geo.a + 20.0 * s)
+    canal = ((x / geo.cw) ** 2 + ((y - geo.yc) / geo.cd) ** 2) <= 1.0
+    lab[nogo | canal] = NOGO
+    return lab, canal
+
+
+def _body_fns(geo: _Geo):
+    """Implicit tests of our body, the discs and the neighbours' bodies. Returns dict name -> fn."""
+    a, b, hb, m = geo.a, geo.b, geo.hb, geo.m
+    p = 2.5  # superellipse exponent: flatter posterior wall and sides than an ellipse
+    conc = 1.2 * geo.scale  # central endplate concavity (mm)
+    waist = 0.06  # the body is 6 % narrower at mid-height than at the endplates
+
+    def r_p(x, y, sx=1.0):
+        return np.abs(x / (a * sx)) ** p + np.abs((y - b) / (b * sx)) ** p
+
+    def body(x, y, z):
+        w = 1.0 - waist * (1.0 - (z / hb) ** 2)
+        rr = r_p(x, y, 1.0)
+        inside = np.abs(x / (a * w)) ** p + np.abs((y - b) / (b * w)) ** p <= 1.0
+        return inside & (np.abs(z) <= hb - conc * (1.0 - np.clip(rr, 0, 1)))
+
+    def disc(x, y, z):
+        rr = r_p(x, y, 1.0)
+        c = conc * (1.0 - np.clip(rr, 0, 1))
+        up = (z > hb - c) & (z < hb + m.disc_above_mm + c)
+        down = (z < -hb + c) & (z > -hb - m.disc_below_mm - c)
+        return (rr <= 1.0) & (up | down)
+
+    def neighbours(x, y, z):
+        rr_up = r_p(x, y, 0.97)
+        rr_dn = r_p(x, y, 1.03)
+        up = (rr_up <= 1.0) & (z >= hb + m.disc_above_mm + conc * (1.0 - np.clip(rr_up, 0, 1)))
+        dn = (rr_dn <= 1.0) & (z <= -hb - m.disc_below_mm - conc * (1.0 - np.clip(rr_dn, 0, 1)))
+        return up | dn
+
+    return body, disc, neighbours
+
+
+def _pedicle_fn(geo: _Geo, side: str):
+    """Pedicle tube: elliptic section (half-width pw/2 along n, half-height ph/2 along z) on the
+    axis through the isthmus, flaring beyond +-2 mm of it (the pedicle is an hourglass)."""
+    c, u, n = geo.isthmus[side], geo.u[side], geo.n[side]
+    s0 = -geo.pillar_len  # back end, inside the articular pillar
+    s1 = (geo.b - c[1]) / u[1]  # front end, at the body's mid-depth
+    flare_w, flare_h, neck = 0.30, 0.15, 2.0 * geo.scale
+
+    def fn(x, y, z):
+        sa = (x - c[0]) * u[0] + (y - c[1]) * u[1]
+        w = (x - c[0]) * n[0] + (y - c[1]) * n[1]
+        v = z - c[2]
+        over = np.maximum(np.abs(sa) - neck, 0.0)
+        hw = 0.5 * geo.pw + flare_w * over
+        hh = 0.5 * geo.ph + flare_h * over
+        return (sa >= s0) & (sa <= s1) & ((w / hw) ** 2 + (v / hh) ** 2 <= 1.0)
+
+    pts = np.stack([c + s0 * u, c + s1 * u])
+    r = np.array([0.5 * geo.pw + flare_w * (max(-s0, s1)) + 1.0] * 2 + [0.5 * geo.ph + flare_h * max(-s0, s1) + 1.0])
+    return fn, pts.min(0) - r, pts.max(0) + r
+
+
+def _bone_parts(geo: _Geo, z_lo: float, z_hi: float):
+    """All posterior-element primitives as (fn, lo, hi)."""
+    m, s = geo.m, geo.scale
+    parts = []
+    eye = np.eye(3)
+    for side, sg in (("left", 1.0), ("right", -1.0)):
+        parts.append(_pedicle_fn(geo, side))
+        c, u, n = geo.isthmus[side], geo.u[side], geo.n[side]
+        ez = np.array([0.0, 0.0, 1.0])
+        # articular pillar: ellipsoid behind the isthmus; its back is the dorsal entry surface
+        pc = c - 0.55 * geo.pillar_len * u
+        parts.append(_superellipsoid(pc, np.stack([u, n, ez], 1),
+                                     [0.55 * geo.pillar_len + 1.5 * s, 0.5 * geo.pw + 3.0 * s, 0.5 * geo.ph + 1.5 * s]))
+        # transverse process: lateral and slightly posterior (15 deg), tapering elliptic rod
+        phi = math.radians(15.0)
+        v_tp = np.array([sg * math.cos(phi), -math.sin(phi), 0.0])
+        half = 0.5 * (m.transverse_process_length_mm + 0.5 * geo.pw + 3.0 * s)
+        tc = pc + half * v_tp
+        parts.append(_superellipsoid(tc, np.stack([v_tp, np.cross(ez, v_tp), ez], 1),
+                                     [half, 3.0 * s, 5.0 * s], p=2.5))
+        # facets: lumbar facet joints are near-sagittal, 1 mm joint space
+        x_sap = sg * (geo.cw + 6.0 * s)
+        x_iap = sg * (geo.cw - 1.5 * s)
+        y_f = pc[1] - 1.0 * s
+        # our superior articular process, rising from the pillar past the disc above
+        z_top = geo.hb + 0.8 * m.disc_above_mm
+        parts.append(_superellipsoid([x_sap, y_f, 0.5 * (geo.zp + z_top)], eye,
+                                     [3.5 * s, 6.0 * s, 0.5 * (z_top - geo.zp) + 1.0], p=3.0))
+        # the upper neighbour's inferior articular process, medial to it
+        z_up0 = geo.hb + 0.2 * m.disc_above_mm
+        parts.append(_superellipsoid([x_iap, geo.yc - geo.cd - 1.0 * s, 0.5 * (z_up0 + z_hi) + 2.0], eye,
+                                     [3.0 * s, 5.0 * s, 0.5 * (z_hi - z_up0) + 2.0], p=3.0))
+        # our inferior articular process, hanging from the lamina past the disc below
+        z_bot = -geo.hb - m.disc_below_mm - 3.0 * s
+        z_i0 = geo.zp - 0.5 * geo.ph
+        parts.append(_superellipsoid([x_iap, geo.yc - geo.cd - 1.0 * s, 0.5 * (z_i0 + z_bot)], eye,
+                                     [3.0 * s, 5.0 * s, 0.5 * (z_i0 - z_bot)], p=3.0))
+        # the lower neighbour's superior articular process, lateral to it
+        z_lo0 = -geo.hb - 0.2 * m.disc_below_mm
+        parts.append(_superellipsoid([x_sap, y_f, 0.5 * (z_lo0 + z_lo) - 2.0], eye,
+                                     [3.5 * s, 6.0 * s, 0.5 * (z_lo0 - z_lo) + 2.0], p=3.0))
+    # laminae: the posterior part of an elliptic ring around the canal
+    zl_top = geo.zp + 0.5 * geo.ph - 1.0 * s
+    zl_bot = -geo.hb - 0.35 * m.disc_below_mm
+    ow, od = geo.cw + geo.tl, geo.cd + geo.tl
+    y_cut = geo.yc - 0.35 * geo.cd
+
+    def lamina(x, y, z):
+        return ((x / ow) ** 2 + ((y - geo.yc) / od) ** 2 <= 1.0) & (y <= y_cut) & (z >= zl_bot) & (z <= zl_top)
+
+    parts.append((lamina, [-ow, geo.yc - od, zl_bot], [ow, y_cut, zl_top]))
+    # spinous process: a rounded plate in the midline
+    ls = m.spinous_length_mm + geo.tl
+    yc_sp = geo.y_lb + geo.tl - 0.5 * ls
+    zc_sp = 0.5 * (zl_top + zl_bot) - 0.1 * m.body_height_mm
+    w_sp = (3.0 if m.level == "L5" else 2.5) * s
+    parts.append(_superellipsoid([0.0, yc_sp, zc_sp], eye, [w_sp, 0.5 * ls, 0.5 * m.spinous_height_mm], p=4.0))
+    return parts
+
+
+def _roots(geo: _Geo):
+    """Exiting nerve roots: from the lateral recess under the pedicle, out through the
+    foramen behind the body's postero-lateral corner, then forward and down into the psoas."""
+    s = geo.scale
+    r = ROOT_RADIUS_MM * s
+    out = []
+    zr = geo.zp - 0.5 * geo.ph - r - 1.0 * s  # 1 mm below the pedicle's lower cortex
+    for sg in (1.0, -1.0):
+        p0 = np.array([sg * (geo.cw - 1.5 * s), geo.yc + 0.3 * geo.cd, zr])
+        p1 = np.array([sg * (geo.a + 3.0 * s), -r - 1.5 * s, zr - 3.0 * s])
+        p2 = np.array([sg * (geo.a + 8.0 * s), 0.45 * geo.m.body_depth_mm, zr - 12.0 * s])
+        out += [_capsule(p0, p1, r), _capsule(p1, p2, r)]
+    return out
+
+
+def _grid_frame(geo: _Geo, spacing: float):
+    """Origin and shape of the grid: x symmetric about 0 (x = 0 is a voxel centre)."""
+    m = geo.m
+    c = geo.isthmus["left"]
+    xx = np.linspace(0.0, 250.0, 1001)
+    y_skin_min = float(geo.skin(xx).min())
+    # wide enough that the pedicle axis, continued backward, reaches the air inside the grid
+    half_x = max(MIN_HALF_WIDTH_MM, c[0] + (c[1] - y_skin_min + AIR_BEHIND_SKIN_MM) * math.tan(geo.theta) + 15.0)
+    nx_half = int(math.ceil(half_x / spacing))
+    y_lo = y_skin_min - AIR_BEHIND_SKIN_MM
+    y_hi = geo.vessel_front + FRONT_OF_VESSELS_MM
+    z_lo = -geo.hb - m.disc_below_mm - NEIGHBOUR_BODY_MM
+    z_hi = geo.hb + m.disc_above_mm + NEIGHBOUR_BODY_MM
+    ny = int(math.ceil((y_hi - y_lo) / spacing)) + 1
+    nz = int(math.ceil((z_hi - z_lo) / spacing)) + 1
+    origin = np.array([-nx_half * spacing, y_lo, z_lo])
+    shape = (2 * nx_half + 1, ny, nz)
+    return origin, shape, z_lo, z_hi
+
+
+def _ball(radius_vox: float) -> np.ndarray:
+    """bool[k, k, k] ball of the voxel offsets with norm <= radius (voxels)."""
+    r = int(math.floor(radius_vox + 1e-9))
+    o = np.arange(-r, r + 1)
+    d2 = o[:, None, None] ** 2 + o[None, :, None] ** 2 + o[None, None, :] ** 2
+    return d2 <= radius_vox**2 + 1e-9
+
+
+def make_vertebra(human: HumanParams | str, level: str, spacing: float = 0.5, seed: int = 0) -> VertebraAnatomy:
+    """Build the label grid of one lumbar level of one synthetic human.
+
+    Args:
+        human: HumanParams, or a name / YAML path for ``load_human``.
+        level: "L1".."L5".
+        spacing: voxel edge (mm), isotropic; 0.5 by default, 1.0 for fast tests / CPU presets.
+        seed: 0 = the nominal anatomy; other seeds jitter every length by the human's jitter_sd.
+    Returns:
+        VertebraAnatomy with grid labels uint8[X, Y, Z] (SPEC section 1 labels), midline_x = 0,
+        meta = {generator, seed, spacing, human, morphometry, landmarks, build_s}.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(human, HumanParams):
+        human = load_human(human)
+    if level not in LEVELS:
+        raise ValueError(f"unknown level {level!r}; use one of {LEVELS}")
+    if not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and 0.1 <= spacing <= 3.0):
+        raise ValueError(f"spacing must be a number of mm in [0.1, 3.0], got {spacing!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    spacing = float(spacing)
+    m = _jitter(human.level(level), human, int(seed))
+    geo = _Geo(m, human)
+    origin, shape, z_lo, z_hi = _grid_frame(geo, spacing)
+    axes = _Axes(origin, shape, spacing)
+
+    # 1. soft tissue: one axial map, the same on every slice
+    lab2d, canal2d = _soft_tissue_2d(geo, axes.c[0], axes.c[1])
+    labels = np.empty(shape, np.uint8)
+    labels[...] = lab2d[:, :, None]
+
+    # 2. discs (preserve), within the body's outline
+    body, disc, neighbours = _body_fns(geo)
+    big = 1e3
+    lo_b = [-geo.a - 1.0, -1.0, z_lo]
+    hi_b = [geo.a + 1.0, 2 * geo.b + 1.0, z_hi]
+    b = axes.box(lo_b, hi_b)
+    if b is not None:
+        sl, (x, y, z) = b
+        d = disc(x, y, z)
+        labels[sl][d & (labels[sl] != NOGO)] = PRESERVE
+
+    # 3. bone: every primitive in its own box, inside one bone box that holds them all
+    parts = [(body, lo_b, hi_b), (neighbours, lo_b, hi_b)] + _bone_parts(geo, z_lo, z_hi)
+    lo = np.min([p[1] for p in parts], axis=0)
+    hi = np.max([p[2] for p in parts], axis=0)
+    bb = axes.box(np.maximum(lo, [-big, -big, z_lo]), np.minimum(hi, [big, big, z_hi]))
+    sl_bone, _ = bb
+    off = np.array([s.start for s in sl_bone], float) * spacing + origin  # world of the box's voxel 0
+    sub_axes = _Axes(off, tuple(s.stop - s.start for s in sl_bone), spacing)
+    bone = np.zeros(sub_axes.shape, bool)
+    for fn, plo, phi in parts:
+        _paint(bone, sub_axes, plo, phi, fn)
+
+    # 4. no-go cut out of bone first (the cortex then lines the canal), then painted last
+    roots = np.zeros(shape, bool)
+    for fn, plo, phi in _roots(geo):
+        _paint(roots, axes, plo, phi, fn)
+    nogo_box = roots[sl_bone] | canal2d[sl_bone[0], sl_bone[1]][:, :, None] | (lab2d[sl_bone[0], sl_bone[1]] == NOGO)[:, :, None]
+    bone &= ~nogo_box
+    # cortex = bone within cortex_mm of non-bone: bone minus its erosion by a ball; the
+    # radius is at least one voxel so cancellous is always enclosed
+    radius = max(1.0, m.cortex_mm / spacing)
+    inner = ndimage.binary_erosion(bone, structure=_ball(radius), border_value=0)
+    sub = labels[sl_bone]
+    sub[bone] = CORTICAL
+    sub[inner] = CANCELLOUS
+    labels[canal2d] = NOGO
+    labels[roots] = NOGO
+
+    grid = LabelGrid(labels, spacing=spacing, origin=origin)
+    lm = Landmarks(
+        isthmus={k: v.tolist() for k, v in geo.isthmus.items()},
+        axis={k: v.tolist() for k, v in geo.u.items()},
+        canal_center_y=geo.yc, canal_half_width=geo.cw, canal_half_depth=geo.cd,
+        pedicle_z=geo.zp, lamina_back_y=geo.y_lb, body_front_y=2 * geo.b,
+    )
+    meta = {
+        "generator": GENERATOR_VERSION,
+        "seed": int(seed),
+        "spacing": spacing,
+        "human": human.as_dict(),
+        "morphometry": m.as_dict(),
+        "landmarks": lm.__dict__,
+        "build_s": time.perf_counter() - t0,
+    }
+    return VertebraAnatomy(human=human.name, level=level, grid=grid, midline_x=0.0, meta=meta)
+
+
+def build_human_levels(human: str | HumanParams, spacing: float = 0.5, seed: int = 0,
+                       levels: Sequence[str] = LEVELS, cache: bool = True) -> list[VertebraAnatomy]:
+    """All requested levels of one human, from the on-disk cache when ``cache`` (see psp.anatomy.cache)."""
+    if not isinstance(human, HumanParams):
+        human = load_human(human)
+    if cache:
+        from psp.anatomy.cache import load_or_build
+
+        return [load_or_build(human, lv, spacing=spacing, seed=seed) for lv in levels]
+    return [make_vertebra(human, lv, spacing=spacing, seed=seed) for lv in levels]
