@@ -3,6 +3,12 @@
 Shared by the simulator and the gold-standard planner so both judge a cylinder the same way.
 Input is the label of every cylinder sample, uint8[N, S, C], slice 0 at the tip and slices
 going backward in steps of ``axial_step`` mm (see ``psp.sim.cylinder``).
+
+Every rule is written once on per-slice counts (``slice_counts``: no-go, bone and cancellous
+samples per slice, int32[N, S]); the label-level functions (``is_safe``, ``cancellous_length``
+...) count and then apply the same rule, and the simulator, which only keeps counts, calls the
+``*_counts`` forms directly. ``safe_distance_counts`` applies ``is_safe`` to every forward
+translation of the drill by a whole number of slices at once.
 """
 
 from __future__ import annotations
@@ -16,6 +22,77 @@ def bone_mask(labels: torch.Tensor) -> torch.Tensor:
     return (labels == CORTICAL) | (labels == CANCELLOUS)
 
 
+def slice_counts(labels: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-slice sample counts. uint8[N, S, C] -> {"nogo", "bone", "cancellous"}: int32[N, S]."""
+    return {
+        "nogo": (labels == NOGO).sum(dim=-1, dtype=torch.int32),
+        "bone": bone_mask(labels).sum(dim=-1, dtype=torch.int32),
+        "cancellous": (labels == CANCELLOUS).sum(dim=-1, dtype=torch.int32),
+    }
+
+
+# ---------------------------------------------------------------- rules on counts
+def touches_nogo_counts(nogo: torch.Tensor) -> torch.Tensor:
+    """bool[N]: any no-go sample in any slice. nogo: int[N, S]."""
+    return (nogo > 0).any(dim=1)
+
+
+def tip_left_bone(bone_tip: torch.Tensor, num_disk: int, tip_exit_fraction: float = 0.0) -> torch.Tensor:
+    """bool[...]: the tip slice's bone fraction (bone samples / C) is <= tip_exit_fraction."""
+    return bone_tip.float() / num_disk <= tip_exit_fraction
+
+
+def broke_through_counts(bone: torch.Tensor, num_disk: int, tip_exit_fraction: float = 0.0) -> torch.Tensor:
+    """bool[N]: some shaft slice (1..S-1) holds bone while the tip slice (0) has left bone."""
+    return (bone[:, 1:] > 0).any(dim=1) & tip_left_bone(bone[:, 0], num_disk, tip_exit_fraction)
+
+
+def is_safe_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int,
+                   tip_exit_fraction: float = 0.0) -> torch.Tensor:
+    """bool[N]: safe = not (no-go contact or breakthrough). nogo, bone: int[N, S]."""
+    return ~(touches_nogo_counts(nogo) | broke_through_counts(bone, num_disk, tip_exit_fraction))
+
+
+def cancellous_length_counts(cancellous: torch.Tensor, num_disk: int, axial_step: float) -> torch.Tensor:
+    """float[N] mm: b = step * sum_s (cancellous samples of slice s) / C."""
+    return axial_step * (cancellous.float() / num_disk).sum(dim=-1)
+
+
+def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int, num_ahead: int,
+                         num_back: int, axial_step: float, l_max: float,
+                         tip_exit_fraction: float = 0.0) -> torch.Tensor:
+    """l_safe (SPEC 5) from one extended cylinder: slices k = -K..S-1 (index j = k + K).
+
+    Translating the drill forward by m slices (m = 0..K) makes slices [-m, S-1-m] its
+    cylinder and slice -m its tip. unsafe(m) = no-go in those slices, or bone in
+    [-m+1, S-1-m] while slice -m has left bone (the ``is_safe_counts`` rule). Returns
+    float[N] mm: min(h * first unsafe m, l_max); 0 when the current pose (m = 0) is unsafe,
+    l_max when no m <= K is unsafe. The true threshold lies in (l_safe - h, l_safe].
+
+    Args:
+        nogo, bone: int[N, K + S] per-slice counts.  num_disk: C.  num_ahead: K.  num_back: S.
+    """
+    n, J = nogo.shape
+    K, S = num_ahead, num_back
+    if J != K + S:
+        raise ValueError(f"expected {K + S} slices (K={K} ahead + S={S} behind), got {J}")
+    zero = torch.zeros(n, 1, dtype=torch.int32, device=nogo.device)
+    cs_n = torch.cat([zero, torch.cumsum((nogo > 0).int(), dim=1, dtype=torch.int32)], dim=1)  # cs[j] = sum_{i<j}
+    cs_b = torch.cat([zero, torch.cumsum((bone > 0).int(), dim=1, dtype=torch.int32)], dim=1)
+    m = torch.arange(K + 1, device=nogo.device)
+    lo = K - m  # tip slice index j of translation m
+    hi = lo + S  # one past the last slice
+    nogo_any = (cs_n[:, hi] - cs_n[:, lo]) > 0  # [N, K+1]
+    shaft_bone = (cs_b[:, hi] - cs_b[:, lo + 1]) > 0
+    tip_out = tip_left_bone(bone[:, lo], num_disk, tip_exit_fraction)
+    unsafe = nogo_any | (shaft_bone & tip_out)
+    any_unsafe = unsafe.any(dim=1)
+    first = torch.argmax(unsafe.int(), dim=1)  # first True (0 if none)
+    dist = (first.float() * axial_step).clamp(max=l_max)
+    return torch.where(any_unsafe, dist, torch.full_like(dist, l_max))
+
+
+# ---------------------------------------------------------------- rules on labels
 def touches_nogo(labels: torch.Tensor) -> torch.Tensor:
     """bool[N]: any sample in no-go."""
     return (labels == NOGO).flatten(1).any(dim=1)
@@ -27,20 +104,20 @@ def broke_through(labels: torch.Tensor, tip_exit_fraction: float = 0.0) -> torch
     Some shaft sample (slices 1..S-1) is bone while the tip cross-section (slice 0) has left
     bone: its bone fraction is <= ``tip_exit_fraction`` (0 = no tip sample in bone).
     """
-    bone = bone_mask(labels)
-    shaft_bone = bone[:, 1:].flatten(1).any(dim=1)
-    tip_frac = bone[:, 0].float().mean(dim=-1)
-    return shaft_bone & (tip_frac <= tip_exit_fraction)
+    return broke_through_counts(bone_mask(labels).sum(dim=-1, dtype=torch.int32), labels.shape[-1],
+                                tip_exit_fraction)
 
 
 def is_safe(labels: torch.Tensor, tip_exit_fraction: float = 0.0) -> torch.Tensor:
     """bool[N]: safe_t = not (no-go contact or breakthrough)."""
-    return ~(touches_nogo(labels) | broke_through(labels, tip_exit_fraction))
+    c = slice_counts(labels)
+    return is_safe_counts(c["nogo"], c["bone"], labels.shape[-1], tip_exit_fraction)
 
 
 def cancellous_length(labels: torch.Tensor, axial_step: float) -> torch.Tensor:
     """float[N] mm: b = |V_drill ∩ V_can| / (pi d^2/4) = step * sum_s (cancellous fraction of slice s)."""
-    return axial_step * (labels == CANCELLOUS).float().mean(dim=-1).sum(dim=-1)
+    return cancellous_length_counts((labels == CANCELLOUS).sum(dim=-1, dtype=torch.int32), labels.shape[-1],
+                                    axial_step)
 
 
 def preserve_length(labels: torch.Tensor, axial_step: float) -> torch.Tensor:

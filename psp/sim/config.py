@@ -1,0 +1,129 @@
+"""The simulator's configuration: every field is a ``Simulator`` keyword and a key of conf/env/*.yaml.
+
+``SimConfig(**yaml)`` (or ``hydra.utils.instantiate`` with ``_target_: psp.sim.SimConfig``)
+builds it; ``Simulator(instances, config)`` consumes it. Defaults are SPEC sections 3 to 8;
+the choices the SPEC leaves open are explained in docs/simulator.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+
+# Motion table (SPEC section 4, paper Table 1). Rows: region of the tip (REGION_NAMES);
+# columns: x, y, z translation in B (mm), beta about e_y, gamma about e_z (rad).
+MOTION_SCALE: tuple[tuple[float, ...], ...] = (
+    (5.00, 2.00, 2.00, 0.050, 0.020),  # air (outside the body)
+    (4.00, 0.40, 0.40, 0.010, 0.004),  # soft: free, preserve, no-go
+    (1.00, 0.00, 0.00, 0.000, 0.000),  # cortical
+    (2.00, 0.00, 0.00, 0.000, 0.000),  # cancellous
+)
+MOTION_NOISE: tuple[tuple[float, ...], ...] = (
+    (0.15, 0.15, 0.15, 0.002, 0.002),
+    (0.40, 0.10, 0.10, 0.001, 0.001),
+    (0.10, 0.00, 0.00, 0.000, 0.000),
+    (0.20, 0.00, 0.00, 0.000, 0.000),
+)
+
+
+def _table(rows: Sequence[Sequence[float]]) -> list[list[float]]:
+    return [list(r) for r in rows]
+
+
+@dataclass
+class SimConfig:
+    """All simulator settings (mm, rad, steps). See docs/simulator.md for each choice."""
+
+    # --- drill (SPEC 3) ---
+    drill_length: float = 200.0  # L: cylinder length behind the tip, long enough to leave the body
+    axial_step: float | None = None  # mm between cylinder slices; None = axial_step_ratio * grid spacing
+    axial_step_ratio: float = 0.9  # used when axial_step is None: just finer than the grid
+    disk_density: float = 1.1  # cross-section points per grid spacing (psp.sim.cylinder.disk_size)
+    # --- safety (SPEC 5) ---
+    l_max: float = 100.0  # safe distance is clipped to [0, l_max] mm
+    tip_exit_fraction: float = 0.0  # tip slice has "left bone" when its bone fraction <= this
+    wall_breach: bool = False  # stricter Gertzbein-Robbins style rule (off in the paper)
+    wall_tolerance: float = 2.0  # mm the cylinder wall may lie outside bone when wall_breach is on
+    # --- reward (SPEC 6): r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover ---
+    reward_weights: tuple[float, float, float, float] = (1.0, 0.01, 0.4, 2.0)
+    # --- motion (SPEC 4) ---
+    motion_scale: list[list[float]] = field(default_factory=lambda: _table(MOTION_SCALE))
+    motion_noise: list[list[float]] = field(default_factory=lambda: _table(MOTION_NOISE))
+    # --- observation (SPEC 7) ---
+    observation: bool = True  # False: no grid is built (faster; for benchmarks and scripted policies)
+    obs_shape: tuple[int, int, int] = (32, 32, 16)  # cells along e_x, e_y, e_z of B
+    obs_cell: float = 4.0  # cell edge, mm
+    obs_center: tuple[float, float, float] = (32.0, 0.0, 0.0)  # box centre in B (mm from the tip)
+    surface_stride: int = 1  # keep every k-th (x, z) column of U_cor (1 = all)
+    surface_noise_std: float = 1.0  # per-point Gaussian noise, mm (drawn once per episode)
+    surface_noise_uniform: float = 2.0  # per-point uniform noise in [-u, u] mm
+    surface_rigid_std: float = 0.0  # per-episode rigid offset of all points (registration error), mm
+    # --- episodes (SPEC 8) ---
+    horizon: int = 200  # T: truncation after this many steps
+    start_offset: tuple[float, float] = (-5.0, 5.0)  # x and z offset (mm) around the GS entry's dorsal projection
+    start_height: tuple[float, float] = (5.0, 20.0)  # tip height above the skin along -y, mm
+    start_tilt_deg: tuple[float, float] = (0.0, 20.0)  # angle between e_x and straight anterior (+y)
+    # --- implementation ---
+    chunk: int = 32  # drills per chunk of the cylinder kernel (cache size; no effect on results)
+
+    def __post_init__(self) -> None:
+        self.reward_weights = tuple(float(w) for w in self.reward_weights)  # type: ignore[assignment]
+        self.obs_shape = tuple(int(v) for v in self.obs_shape)  # type: ignore[assignment]
+        self.obs_center = tuple(float(v) for v in self.obs_center)  # type: ignore[assignment]
+        self.start_offset = tuple(float(v) for v in self.start_offset)  # type: ignore[assignment]
+        self.start_height = tuple(float(v) for v in self.start_height)  # type: ignore[assignment]
+        self.start_tilt_deg = tuple(float(v) for v in self.start_tilt_deg)  # type: ignore[assignment]
+        self.motion_scale = _table(self.motion_scale)
+        self.motion_noise = _table(self.motion_noise)
+        problems = []
+        if not self.drill_length > 0:
+            problems.append(f"drill_length must be > 0 mm, got {self.drill_length}")
+        if self.axial_step is not None and not self.axial_step > 0:
+            problems.append(f"axial_step must be > 0 mm or null, got {self.axial_step}")
+        if not self.axial_step_ratio > 0:
+            problems.append(f"axial_step_ratio must be > 0, got {self.axial_step_ratio}")
+        if not self.disk_density > 0:
+            problems.append(f"disk_density must be > 0, got {self.disk_density}")
+        if not self.l_max >= 0:
+            problems.append(f"l_max must be >= 0 mm, got {self.l_max}")
+        if not 0.0 <= self.tip_exit_fraction < 1.0:
+            problems.append(f"tip_exit_fraction must be in [0, 1), got {self.tip_exit_fraction}")
+        if len(self.reward_weights) != 4:
+            problems.append(f"reward_weights needs 4 values (bone, damage, enter, recover), got {self.reward_weights}")
+        for name in ("motion_scale", "motion_noise"):
+            t = getattr(self, name)
+            if len(t) != 4 or any(len(r) != 5 for r in t):
+                problems.append(f"{name} must be 4 rows (air, soft, cortical, cancellous) x 5 columns (x, y, z, beta, gamma)")
+            elif any(v < 0 or not math.isfinite(v) for r in t for v in r):
+                problems.append(f"{name} values must be finite and >= 0")
+        if len(self.obs_shape) != 3 or min(self.obs_shape) < 1:
+            problems.append(f"obs_shape must be 3 positive cell counts, got {self.obs_shape}")
+        if not self.obs_cell > 0:
+            problems.append(f"obs_cell must be > 0 mm, got {self.obs_cell}")
+        if len(self.obs_center) != 3:
+            problems.append(f"obs_center must be 3 mm values (B frame), got {self.obs_center}")
+        if self.surface_stride < 1:
+            problems.append(f"surface_stride must be >= 1, got {self.surface_stride}")
+        for name in ("surface_noise_std", "surface_noise_uniform", "surface_rigid_std"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must be >= 0 mm, got {getattr(self, name)}")
+        if self.horizon < 1:
+            problems.append(f"horizon must be >= 1 step, got {self.horizon}")
+        for name in ("start_offset", "start_height", "start_tilt_deg"):
+            v = getattr(self, name)
+            if len(v) != 2 or v[0] > v[1]:
+                problems.append(f"{name} must be a range [low, high] with low <= high, got {v}")
+        if self.start_height[0] < 0:
+            problems.append(f"start_height must be >= 0 mm (the start is in air above the skin), got {self.start_height}")
+        if self.chunk < 1:
+            problems.append(f"chunk must be >= 1, got {self.chunk}")
+        if problems:
+            raise ValueError("invalid SimConfig: " + "; ".join(problems))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        return [f.name for f in fields(cls)]

@@ -1,0 +1,451 @@
+"""The batched drilling simulator (SPEC sections 3 to 8): N drills advance in one tensor step.
+
+    sim = Simulator(instances, SimConfig(), device="cpu")
+    g = torch.Generator().manual_seed(0)
+    state, out = sim.initial_state(1024, g)           # reset all drills
+    state, out = sim.step(state, action, g)           # action: int64[N] in 0..10
+    state, out = sim.reset(state, done, g)            # partial reset: bool[N]
+
+``out`` is a dict of per-drill tensors (see ``Simulator.step``). All grids are packed once in
+a ``GridBank`` (two sides of a vertebra share one grid); drills refer to them by index. Every
+random number comes from the generator passed in, so a seed fixes a rollout; nothing inside
+``step`` or ``reset`` synchronises with the host, and the same code runs on CPU and CUDA.
+
+The expensive part is the cylinder: one extended cylinder per drill, slices from l_max ahead
+of the tip to L behind it (axial step h), each with C cross-section points. Per slice we keep
+the counts of no-go, bone and cancellous samples; safety, penetration and l_safe are read off
+those counts with ``psp.sim.measure`` (the planner's rules), and the drill's own slices also
+mark damaged preserve voxels in the damage record.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from psp.anatomy.instance import Instance
+from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, PRESERVE
+from psp.sim import measure
+from psp.sim.config import SimConfig
+from psp.sim.cylinder import disk_pattern, disk_size
+from psp.sim.damage import damage_count, damage_mm, preserve_ordinals
+from psp.sim.frames import frame_from_direction
+from psp.sim.grids import GridBank
+from psp.sim.motion import (
+    BACKWARD,
+    FORWARD,
+    LABEL_TO_REGION,
+    action_table,
+    apply_motion,
+    draw_unit_noise,
+    motion_delta,
+)
+from psp.sim.observation import FAR, DrillCells, dorsal_surface, rasterize
+from psp.sim.sampler import InstanceSampler
+from psp.sim.state import SimState, where_state
+
+OUTPUT_KEYS: tuple[str, ...] = (
+    "reward", "r_bone", "r_dam", "r_enter", "r_recover", "cost", "safe", "safe_distance",
+    "penetration_mm", "damage_mm", "tip_region", "tip_label", "on_target_side", "truncated", "step",
+)
+
+
+class Simulator:
+    """Batched drilling simulator over a fixed list of instances.
+
+    Args:
+        instances: the (human, level, side) instances; grids shared between instances (the two
+            sides of a level) are stored once (deduplicated by identity).
+        config: ``SimConfig``; keyword overrides (``Simulator(inst, horizon=50)``) are applied on top.
+        sampler: ``InstanceSampler`` used by ``reset`` (default: uniform over all instances, no scaling).
+        device: where every tensor lives.
+    """
+
+    def __init__(self, instances: Sequence[Instance], config: SimConfig | None = None, *,
+                 sampler: InstanceSampler | None = None, device: torch.device | str = "cpu", **overrides):
+        if len(instances) == 0:
+            raise ValueError("Simulator needs at least one Instance")
+        cfg = config if config is not None else SimConfig()
+        if overrides:
+            unknown = set(overrides) - set(SimConfig.keys())
+            if unknown:
+                raise TypeError(f"unknown Simulator settings {sorted(unknown)}; valid: {SimConfig.keys()}")
+            cfg = SimConfig(**{**cfg.to_dict(), **overrides})
+        self.config = cfg
+        self.instances = list(instances)
+        self.sampler = sampler if sampler is not None else InstanceSampler(num_instances=len(self.instances))
+        if self.sampler.num_instances != len(self.instances):
+            raise ValueError(f"sampler has {self.sampler.num_instances} weights for {len(self.instances)} instances")
+        self.device = torch.device(device)
+
+        # --- grids, deduplicated by identity ---
+        grids, grid_of = [], []
+        for inst in self.instances:
+            for gi, g in enumerate(grids):
+                if g is inst.grid:
+                    grid_of.append(gi)
+                    break
+            else:
+                grids.append(inst.grid)
+                grid_of.append(len(grids) - 1)
+        self.grids = grids
+        self.bank = GridBank(grids)
+        s = self.bank.spacing
+        self.spacing = s
+        d = np.array([inst.gs.d_mm for inst in self.instances], dtype=np.float64)
+        if not np.all(np.isfinite(d)) or np.any(d <= 0):
+            raise ValueError(f"every instance needs a drill diameter gs.d_mm > 0, got {d.tolist()}")
+
+        # --- cylinder sampling ---
+        self.h = float(cfg.axial_step) if cfg.axial_step is not None else cfg.axial_step_ratio * s
+        self.num_back = int(math.floor(cfg.drill_length / self.h + 1e-9)) + 1  # S: slices 0..S-1 behind the tip
+        self.num_ahead = int(math.ceil(cfg.l_max / self.h - 1e-9))  # K: slices -K..-1 ahead
+        # one disk for all drills, dense enough for the widest one (first n points of a Vogel
+        # spiral are a scaled n-point spiral, so a finer pattern is still equal-area)
+        self.num_disk = disk_size(float(d.max()), s, cfg.disk_density)
+        ticks = self.h * torch.arange(-self.num_ahead, self.num_back, dtype=torch.float64)
+        self._ticks = ticks.float()
+
+        # --- per-grid tables ---
+        ordinal, self.num_preserve = preserve_ordinals(grids)
+        self._ordinal = torch.from_numpy(ordinal)
+        centers, skin, skin_offset, surf = [], [], [0], []
+        for g in grids:
+            lab = g.labels
+            bone = (lab == CORTICAL) | (lab == CANCELLOUS)
+            if bone.any():
+                idx = np.argwhere(bone)
+                centers.append(g.index_to_world((idx.min(0) + idx.max(0)) / 2.0))
+            else:
+                centers.append(g.index_to_world((np.array(g.shape) - 1) / 2.0))
+            body = lab != AIR
+            first = np.where(body.any(axis=1), body.argmax(axis=1), g.shape[1] - 1)  # [X, Z]
+            # skin surface: outer face of the first non-air voxel of each column, world y
+            skin.append((g.origin[1] + s * (first - 0.5)).ravel())
+            skin_offset.append(skin_offset[-1] + first.size)
+            surf.append(dorsal_surface(g, cfg.surface_stride))
+        self._center = torch.tensor(np.stack(centers), dtype=torch.float32)
+        self._skin = torch.tensor(np.concatenate(skin), dtype=torch.float32)
+        self._skin_offset = torch.tensor(skin_offset[:-1], dtype=torch.int64)
+        m = max(1, max(len(p) for p in surf))
+        pts = np.full((len(grids), m, 3), FAR, dtype=np.float32)
+        for gi, p in enumerate(surf):
+            pts[gi, : len(p)] = p
+        self._surface = torch.from_numpy(pts)
+        self._surface_count = torch.tensor([len(p) for p in surf], dtype=torch.int64)
+
+        # --- per-instance tables ---
+        self._grid_of = torch.tensor(grid_of, dtype=torch.int64)
+        self._diameter = torch.tensor(d, dtype=torch.float32)
+        self._entry = torch.tensor(np.stack([inst.gs.entry for inst in self.instances]), dtype=torch.float32)
+        self._midline = torch.tensor([inst.midline_x for inst in self.instances], dtype=torch.float32)
+        self._side = torch.tensor([inst.side_sign for inst in self.instances], dtype=torch.float32)
+
+        # --- constant tables ---
+        self._actions = action_table()
+        self._scale_tab = torch.tensor(cfg.motion_scale, dtype=torch.float32)
+        self._noise_tab = torch.tensor(cfg.motion_noise, dtype=torch.float32)
+        self._region_of_label = torch.tensor(LABEL_TO_REGION, dtype=torch.int64)
+        self._disk = disk_pattern(self.num_disk)
+        self._weights = torch.tensor(cfg.reward_weights, dtype=torch.float32)
+        self.cells = DrillCells(cfg.obs_shape, cfg.obs_cell, cfg.obs_center, cfg.drill_length) if cfg.observation else None
+        self.to(self.device)
+
+    # ------------------------------------------------------------------ plumbing
+    _TENSORS = ("_ticks", "_ordinal", "_center", "_skin", "_skin_offset", "_surface", "_surface_count",
+                "_grid_of", "_diameter", "_entry", "_midline", "_side", "_actions", "_scale_tab",
+                "_noise_tab", "_region_of_label", "_disk", "_weights")
+
+    def to(self, device: torch.device | str) -> Simulator:
+        """Move every table (grids included) to ``device``; states move with ``SimState.to``."""
+        self.device = torch.device(device)
+        self.bank.to(self.device)
+        for name in self._TENSORS:
+            setattr(self, name, getattr(self, name).to(self.device))
+        if self.cells is not None:
+            self.cells.to(self.device)
+        return self
+
+    @property
+    def num_instances(self) -> int:
+        return len(self.instances)
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int] | None:
+        return self.config.obs_shape if self.config.observation else None
+
+    def state_bytes_per_drill(self) -> int:
+        """Bytes of state per drill (damage record and surface points included)."""
+        return (3 + 9 + 1 + 3 + 5) * 4 + 4 * 8 + (self.num_preserve + 1) + self._surface.shape[1] * 12
+
+    # ------------------------------------------------------------------ geometry
+    def _voxel_map(self, grid: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Affine world -> voxel map per drill: v = b + a * x (elementwise).
+
+        With scale k about the vertebra centre c: anatomy point c + (x - c) / k, voxel
+        (anatomy - origin) / s, so a = 1 / (s k), b = (c - origin) / s - c * a. float[N, 3] each.
+        """
+        c = self._center[grid]
+        a = 1.0 / (self.spacing * scale)
+        b = (c - self.bank.origin[grid]) / self.spacing - c * a
+        return a, b
+
+    def _label_at(self, grid: torch.Tensor, a: torch.Tensor, b: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """uint8[N]: label of the voxel containing world point x[n] (AIR outside)."""
+        return self.bank.lookup_voxel(grid, (b + a * x)[:, None, :])[:, 0]
+
+    def _cylinder(self, tip: torch.Tensor, rot: torch.Tensor, radius: torch.Tensor, grid: torch.Tensor,
+                  scale: torch.Tensor, record: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """Sample the extended cylinder (slices -K..S-1) of every drill.
+
+        Returns per-slice counts int32[N, K+S] ("nogo", "bone", "cancellous") and, when
+        ``record`` is given, marks there the preserve voxels cut by the drill (slices 0..S-1)
+        whose centre lies inside it (in place).
+        """
+        n = tip.shape[0]
+        out = {k: torch.empty(n, self._ticks.shape[0], dtype=torch.int32, device=tip.device)
+               for k in ("nogo", "bone", "cancellous")}
+        ch = self.config.chunk
+        for i in range(0, n, ch):
+            sl = slice(i, min(n, i + ch))
+            res = self._cylinder_chunk(tip[sl], rot[sl], radius[sl], grid[sl], scale[sl],
+                                       None if record is None else record[sl])
+            for k, v in res.items():
+                out[k][sl] = v
+        return out
+
+    def _cylinder_chunk(self, tip, rot, radius, grid, scale, record):
+        a, b = self._voxel_map(grid, scale)
+        ex, ey, ez = rot[..., 0] * a, rot[..., 1] * a, rot[..., 2] * a  # frame in voxel units per mm
+        tip_v = b + a * tip  # [n, 3]
+        # sample = tip - t e_x + r (u e_y + v e_z); +0.5 so floor() rounds to the nearest voxel
+        ax = tip_v[:, None, :] - self._ticks[None, :, None] * ex[:, None, :] + 0.5  # [n, J, 3]
+        du = radius[:, None, None] * self._disk[None, :, 0:1]
+        dv = radius[:, None, None] * self._disk[None, :, 1:2]
+        cr = du * ey[:, None, :] + dv * ez[:, None, :]  # [n, C, 3]
+        shape = self.bank.shape[grid]  # [n, 3]
+        f = [torch.floor(ax[:, :, None, k] + cr[:, None, :, k]) for k in range(3)]  # [n, J, C] each
+        inside = None
+        for k in range(3):
+            lim = shape[:, k].to(f[k].dtype)[:, None, None]
+            ok = (f[k] >= 0) & (f[k] < lim)
+            inside = ok if inside is None else inside & ok
+        ix, iy, iz = (fk.to(torch.int64) for fk in f)
+        lin = (ix * shape[:, 1, None, None] + iy) * shape[:, 2, None, None] + iz + self.bank.offset[grid][:, None, None]
+        lin = torch.where(inside, lin, torch.zeros_like(lin))
+        lab = torch.where(inside, self.bank.flat[lin], torch.zeros((), dtype=torch.uint8, device=tip.device))
+        counts = measure.slice_counts(lab)
+        if record is not None:
+            k0 = self.num_ahead  # slices k0.. are the drill itself (ticks >= 0)
+            labd, lind, insd = lab[:, k0:], lin[:, k0:], inside[:, k0:]
+            pres = (labd == PRESERVE) & insd
+            # voxel centre (voxel coords) minus tip, mapped back to mm; test it against the cylinder
+            cx = (f[0][:, k0:] - tip_v[:, 0, None, None]) / a[:, 0, None, None]
+            cy = (f[1][:, k0:] - tip_v[:, 1, None, None]) / a[:, 1, None, None]
+            cz = (f[2][:, k0:] - tip_v[:, 2, None, None]) / a[:, 2, None, None]
+            e = rot[..., 0]
+            t = -(cx * e[:, 0, None, None] + cy * e[:, 1, None, None] + cz * e[:, 2, None, None])
+            rad2 = cx * cx + cy * cy + cz * cz - t * t
+            inside_c = (t >= 0) & (t <= self.config.drill_length) & (rad2 <= (radius * radius)[:, None, None])
+            cand = pres & inside_c
+            ordv = self._ordinal[lind].to(torch.int64)
+            p1 = self.num_preserve + 1
+            rows = torch.arange(record.shape[0], device=tip.device)[:, None, None] * p1
+            idx = rows + torch.where(cand, ordv, torch.full_like(ordv, self.num_preserve))
+            record.view(-1).index_put_((idx.flatten(),), torch.ones((), dtype=torch.uint8, device=tip.device))
+        return counts
+
+    def _measure(self, state_tip, state_rot, diameter, grid, scale, record, instance):
+        """Everything read off one pose: safety, penetration, damage count, l_safe, tip label."""
+        radius = 0.5 * diameter
+        cnt = self._cylinder(state_tip, state_rot, radius, grid, scale, record)
+        k0, S, C = self.num_ahead, self.num_back, self.num_disk
+        nogo, bone, can = cnt["nogo"], cnt["bone"], cnt["cancellous"]
+        tef = self.config.tip_exit_fraction
+        safe = measure.is_safe_counts(nogo[:, k0:], bone[:, k0:], C, tef)
+        penetration = measure.cancellous_length_counts(can[:, k0:], C, self.h)
+        l_safe = measure.safe_distance_counts(nogo, bone, C, k0, S, self.h, self.config.l_max, tef)
+        a, b = self._voxel_map(grid, scale)
+        tip_label = self._label_at(grid, a, b, state_tip)
+        dmg = damage_count(record) if record is not None else None
+        return safe, penetration, l_safe, tip_label, dmg
+
+    def _voxel_volume(self, scale: torch.Tensor) -> torch.Tensor:
+        return self.spacing**3 * scale.prod(dim=-1)
+
+    def _on_target_side(self, tip, instance, grid, scale):
+        c = self._center[grid][:, 0]
+        mid = c + scale[:, 0] * (self._midline[instance] - c)
+        return self._side[instance] * (tip[:, 0] - mid) > 0
+
+    # ------------------------------------------------------------------ episodes
+    def initial_state(self, n: int, generator: torch.Generator | None = None,
+                      instance: torch.Tensor | None = None, scale: torch.Tensor | None = None
+                      ) -> tuple[SimState, dict[str, torch.Tensor]]:
+        """A fresh batch of n drills, all reset. Returns (state, outputs) like ``reset``."""
+        dev = self.device
+        z = torch.zeros(n, device=dev)
+        zi = torch.zeros(n, dtype=torch.int64, device=dev)
+        state = SimState(
+            tip=torch.zeros(n, 3, device=dev), rot=torch.eye(3, device=dev).expand(n, 3, 3).clone(),
+            diameter=torch.ones(n, device=dev), instance=zi.clone(), grid=zi.clone(),
+            scale=torch.ones(n, 3, device=dev), step=zi.clone(), region=zi.clone(), penetration=z.clone(),
+            damage=z.clone(), cost=z.clone(), bone_sum=z.clone(),
+            record=torch.zeros(n, self.num_preserve + 1, dtype=torch.uint8, device=dev),
+            surface=torch.full((n, self._surface.shape[1], 3), FAR, device=dev),
+        )
+        return self.reset(state, torch.ones(n, dtype=torch.bool, device=dev), generator, instance, scale)
+
+    def reset(self, state: SimState, mask: torch.Tensor, generator: torch.Generator | None = None,
+              instance: torch.Tensor | None = None, scale: torch.Tensor | None = None
+              ) -> tuple[SimState, dict[str, torch.Tensor]]:
+        """Start new episodes for the drills where ``mask`` (bool[N]) is True.
+
+        Draws (for all N, so the random stream does not depend on the mask): instance and
+        scale from the sampler (or the given int64[N] / float[N, 3]), the start pose in air
+        above the target pedicle, the episode's surface noise. The start pose: tip at the GS
+        entry's (x, z) + U[start_offset] each, ``start_height`` above the skin of that column
+        along -y; e_x tilted from +y by U[start_tilt_deg] toward a uniform azimuth.
+        Returns (state, outputs) with the step outputs of the start pose (reward terms 0).
+        """
+        n, dev, cfg = state.batch_size, self.device, self.config
+        if mask.shape != (n,):
+            raise ValueError(f"reset mask must be bool[{n}], got shape {tuple(mask.shape)}")
+        mask = mask.to(torch.bool)
+        inst, sc = self.sampler.sample(n, generator, dev)
+        if instance is not None:
+            inst = instance.to(dev, torch.int64)
+        if scale is not None:
+            sc = scale.to(dev, torch.float32)
+        grid = self._grid_of[inst]
+        c = self._center[grid]
+        u = torch.rand(n, 6, generator=generator, device=dev)
+        lo, hi = cfg.start_offset
+        entry = c + sc * (self._entry[inst] - c)  # GS entry in the scaled world
+        x0 = entry[:, 0] + lo + (hi - lo) * u[:, 0]
+        z0 = entry[:, 2] + lo + (hi - lo) * u[:, 1]
+        y_skin = self._skin_y(grid, sc, x0, z0)
+        hlo, hhi = cfg.start_height
+        y0 = y_skin - (hlo + (hhi - hlo) * u[:, 2])
+        tip = torch.stack([x0, y0, z0], dim=-1)
+        tlo, thi = (math.radians(v) for v in cfg.start_tilt_deg)
+        theta = tlo + (thi - tlo) * u[:, 3]
+        phi = 2.0 * math.pi * u[:, 4]
+        ex = torch.stack([torch.sin(theta) * torch.cos(phi), torch.cos(theta), torch.sin(theta) * torch.sin(phi)], -1)
+        rot = frame_from_direction(ex)
+        # surface points of this episode: scaled, per-point noise, one rigid offset
+        pts = self._surface[grid]  # [n, M, 3]
+        valid = pts[..., 0:1] < FAR / 2
+        M = pts.shape[1]
+        g = torch.randn(n, M, 3, generator=generator, device=dev)
+        uu = torch.rand(n, M, 3, generator=generator, device=dev) * 2.0 - 1.0
+        rigid = torch.randn(n, 1, 3, generator=generator, device=dev) * cfg.surface_rigid_std
+        noisy = c[:, None, :] + sc[:, None, :] * (pts - c[:, None, :]) \
+            + cfg.surface_noise_std * g + cfg.surface_noise_uniform * uu + rigid
+        surface = torch.where(valid, noisy, torch.full_like(noisy, FAR))
+        diameter = self._diameter[inst]
+        record = state.record
+        record.masked_fill_(mask[:, None], 0)
+        z = torch.zeros(n, device=dev)
+        fresh = SimState(tip=tip, rot=rot, diameter=diameter, instance=inst, grid=grid, scale=sc,
+                         step=torch.zeros(n, dtype=torch.int64, device=dev), region=state.region,
+                         penetration=z, damage=z, cost=z, bone_sum=z, record=record, surface=surface)
+        new = where_state(mask, fresh, state)
+        # the start pose's own measurements: b_0, m_0 (V_dam_0 = V_drill_0 ∩ V_pres), c_0
+        # (drills not being reset re-mark their current cylinder: idempotent)
+        safe, pen, l_safe, tip_label, dmg = self._measure(new.tip, new.rot, new.diameter, new.grid, new.scale,
+                                                          record, new.instance)
+        dam = damage_mm(dmg, self._voxel_volume(new.scale), new.diameter)
+        cost = (~safe).float()
+        region = self._region_of_label[tip_label.long()]
+        new.penetration = torch.where(mask, pen, state.penetration)
+        new.damage = torch.where(mask, dam, state.damage)
+        new.cost = torch.where(mask, cost, state.cost)
+        new.region = torch.where(mask, region, state.region)
+        zero = torch.zeros(n, device=dev)
+        out = self._outputs(new, zero, zero, zero, zero, zero, cost, safe, l_safe, tip_label)
+        return new, out
+
+    def _skin_y(self, grid, scale, x, z):
+        """World y of the skin (outer face of the first non-air voxel) of the column at (x, z)."""
+        c = self._center[grid]
+        s = self.spacing
+        o = self.bank.origin[grid]
+        shp = self.bank.shape[grid]
+        ax = c[:, 0] + (x - c[:, 0]) / scale[:, 0]
+        az = c[:, 2] + (z - c[:, 2]) / scale[:, 2]
+        ix = torch.round((ax - o[:, 0]) / s).long().clamp(min=torch.zeros_like(shp[:, 0]), max=shp[:, 0] - 1)
+        iz = torch.round((az - o[:, 2]) / s).long().clamp(min=torch.zeros_like(shp[:, 2]), max=shp[:, 2] - 1)
+        y = self._skin[self._skin_offset[grid] + ix * shp[:, 2] + iz]
+        return c[:, 1] + scale[:, 1] * (y - c[:, 1])
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, state: SimState, action: torch.Tensor, generator: torch.Generator | None = None,
+             unit_noise: torch.Tensor | None = None) -> tuple[SimState, dict[str, torch.Tensor]]:
+        """Advance every drill by one action.
+
+        Args:
+            state: current state (its damage record is updated in place).
+            action: int64[N] in 0..10 (not checked here: the env validates).
+            generator: source of the motion noise.
+            unit_noise: float[N, 5] pre-drawn g + u (see ``motion.draw_unit_noise``); zeros turn
+                the noise off; None draws it from ``generator``.
+        Returns:
+            (state', outputs) with outputs (all [N]):
+              reward, r_bone, r_dam, r_enter, r_recover: float, the reward and its four terms;
+              cost: float c_t in {0, 1};  safe: bool;  safe_distance: float l_safe (mm);
+              penetration_mm: float b_t;  damage_mm: float m_t;  tip_region: int64 (0 air,
+              1 soft, 2 cortical, 3 cancellous);  tip_label: int64 label at the tip;
+              on_target_side: bool;  truncated: bool (step >= horizon);  step: int64;
+              observation: uint8[N, X, Y, Z] when the observation is on.
+        """
+        n, dev = state.batch_size, self.device
+        action = action.to(dev, torch.int64).reshape(n)
+        if unit_noise is None:
+            unit_noise = draw_unit_noise(n, generator, device=dev)
+        delta = motion_delta(action, state.region, unit_noise, self._scale_tab, self._noise_tab, self._actions)
+        tip, rot = apply_motion(state.tip, state.rot, delta)
+        safe, pen, l_safe, tip_label, dmg = self._measure(tip, rot, state.diameter, state.grid, state.scale,
+                                                          state.record, state.instance)
+        dam = damage_mm(dmg, self._voxel_volume(state.scale), state.diameter)
+        cost = (~safe).float()
+        side = self._on_target_side(tip, state.instance, state.grid, state.scale)
+        # r_bone = (b_t - b_(t-1)) while the tip is on the target side
+        r_bone = torch.where(side, pen - state.penetration, torch.zeros_like(pen))
+        r_dam = state.damage - dam  # m_(t-1) - m_t
+        bone_sum = state.bone_sum + r_bone
+        r_enter = -(1.0 - state.cost) * cost * bone_sum  # -(1 - c_prev) c sum(r_bone)
+        r_recover = cost * ((action == BACKWARD).float() - (action == FORWARD).float())
+        new = SimState(tip=tip, rot=rot, diameter=state.diameter, instance=state.instance, grid=state.grid,
+                       scale=state.scale, step=state.step + 1, region=self._region_of_label[tip_label.long()],
+                       penetration=pen, damage=dam, cost=cost, bone_sum=bone_sum, record=state.record,
+                       surface=state.surface)
+        out = self._outputs(new, r_bone, r_dam, r_enter, r_recover, None, cost, safe, l_safe, tip_label)
+        return new, out
+
+    def _outputs(self, st, r_bone, r_dam, r_enter, r_recover, reward, cost, safe, l_safe, tip_label):
+        w = self._weights
+        if reward is None:
+            reward = w[0] * r_bone + w[1] * r_dam + w[2] * r_enter + w[3] * r_recover
+        out = {
+            "reward": reward, "r_bone": r_bone, "r_dam": r_dam, "r_enter": r_enter, "r_recover": r_recover,
+            "cost": cost, "safe": safe, "safe_distance": l_safe, "penetration_mm": st.penetration,
+            "damage_mm": st.damage, "tip_region": st.region, "tip_label": tip_label.long(),
+            "on_target_side": self._on_target_side(st.tip, st.instance, st.grid, st.scale),
+            "truncated": st.step >= self.config.horizon, "step": st.step,
+        }
+        if self.cells is not None:
+            out["observation"] = self.observe(st)
+        return out
+
+    def observe(self, state: SimState) -> torch.Tensor:
+        """uint8[N, X, Y, Z] observation of the current poses (SPEC 7)."""
+        if self.cells is None:
+            raise RuntimeError("the observation is switched off (SimConfig.observation = False)")
+        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, self.cells)
+
+
+__all__ = ["Simulator", "SimConfig", "InstanceSampler", "SimState", "OUTPUT_KEYS"]
