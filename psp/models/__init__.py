@@ -1,0 +1,30 @@
+"""CNN encoders, actor, critic, safety ensemble and safety filter (SPEC section 9)."""
+
+from psp.models.actor_critic import FEATURES_KEY, NUM_ACTIONS, ActorCritic, make_actor_critic
+from psp.models.encoder import GridEncoder, mlp
+from psp.models.factory import Agent, make_agent
+from psp.models.safety import (
+    BACKWARD_ACTION,
+    EnsembleLinear,
+    SafetyEnsemble,
+    SafetyFilter,
+    bootstrap_weights,
+    make_safety_module,
+)
+
+__all__ = [
+    "BACKWARD_ACTION",
+    "NUM_ACTIONS",
+    "FEATURES_KEY",
+    "ActorCritic",
+    "Agent",
+    "EnsembleLinear",
+    "GridEncoder",
+    "SafetyEnsemble",
+    "SafetyFilter",
+    "bootstrap_weights",
+    "make_actor_critic",
+    "make_agent",
+    "make_safety_module",
+    "mlp",
+]

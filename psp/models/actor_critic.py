@@ -1,0 +1,87 @@
+"""Categorical actor over the 11 drill actions and the value head (SPEC section 9)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import ProbabilisticActor, ValueOperator
+
+from psp.models.encoder import GridEncoder, mlp
+
+NUM_ACTIONS = 11  # SPEC section 4: 0 forward, 1 backward, ..., 10 no movement
+OBS_KEY = "observation"
+FEATURES_KEY = "features"  # the actor's CNN features, float[*B, feature_dim]
+CRITIC_FEATURES_KEY = "critic_features"  # the critic's own CNN features (unshared encoders)
+
+
+@dataclass
+class ActorCritic:
+    """The PPO networks.
+
+    Attributes:
+        actor: reads "observation"; writes "features", "logits" float[*B, A], "action"
+            int64[*B] and "action_log_prob" float[*B] (torch ``Categorical``; deterministic
+            mode = argmax).
+        critic: the value network as the PPO loss runs it. With a shared encoder it is only the
+            value head on "features": ``ClipPPOLoss`` runs the actor first on the same
+            tensordict, so the critic reads the features of that pass and the encoder is run
+            once per minibatch for both losses (and gets both gradients). Without sharing it
+            is its own encoder + head on "observation".
+        value: "observation" -> "state_value" float[*B, 1] on its own (for GAE and inspection).
+        encoder: the actor's ``GridEncoder``.
+    """
+
+    actor: ProbabilisticActor
+    critic: TensorDictModule
+    value: TensorDictModule
+    encoder: GridEncoder
+
+
+def make_actor_critic(
+    encoder_factory: Callable[[], GridEncoder],
+    actor_hidden: Sequence[int] = (128,),
+    critic_hidden: Sequence[int] = (128,),
+    share_encoder: bool = True,
+    activation: str = "elu",
+    num_actions: int = NUM_ACTIONS,
+    obs_key: str = OBS_KEY,
+) -> ActorCritic:
+    """Build actor, critic and value network.
+
+    Args:
+        encoder_factory: returns a new ``GridEncoder`` (called once, or twice when the actor
+            and critic have their own encoders).
+        actor_hidden, critic_hidden: hidden widths of the heads after the encoder.
+        share_encoder: one encoder for actor and critic.
+        activation: activation of the heads.
+        num_actions: size of the categorical action space.
+        obs_key: observation key, uint8[*B, X, Y, Z].
+    """
+    encoder = encoder_factory()
+    feat = encoder.feature_dim
+    encode = TensorDictModule(encoder, in_keys=[obs_key], out_keys=[FEATURES_KEY])
+    policy_head = TensorDictModule(
+        mlp(feat, actor_hidden, num_actions, activation, out_std=0.01), in_keys=[FEATURES_KEY], out_keys=["logits"]
+    )
+    actor = ProbabilisticActor(
+        TensorDictSequential(encode, policy_head),
+        in_keys=["logits"],
+        out_keys=["action"],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+    )
+    if share_encoder:
+        critic = ValueOperator(mlp(feat, critic_hidden, 1, activation, out_std=1.0), in_keys=[FEATURES_KEY])
+        value = TensorDictSequential(encode, critic)
+    else:
+        own = encoder_factory()
+        critic = TensorDictSequential(
+            TensorDictModule(own, in_keys=[obs_key], out_keys=[CRITIC_FEATURES_KEY]),
+            ValueOperator(mlp(own.feature_dim, critic_hidden, 1, activation, out_std=1.0),
+                          in_keys=[CRITIC_FEATURES_KEY]),
+        )
+        value = critic
+    return ActorCritic(actor=actor, critic=critic, value=value, encoder=encoder)

@@ -1,0 +1,121 @@
+"""Build the whole agent (actor, critic, safety ensemble, filter) from the config sections."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.modules import ProbabilisticActor
+
+from psp.models.actor_critic import NUM_ACTIONS, OBS_KEY, make_actor_critic
+from psp.models.encoder import GridEncoder
+from psp.models.safety import SafetyEnsemble, SafetyFilter, make_safety_module
+
+
+def _as_kwargs(section: Any) -> dict:
+    """A config section (DictConfig, dataclass or dict) as a plain dict of keywords."""
+    if isinstance(section, Mapping):
+        return {k: (list(v) if isinstance(v, Sequence) and not isinstance(v, str) else v)
+                for k, v in section.items()}
+    try:
+        from omegaconf import OmegaConf
+
+        return OmegaConf.to_container(OmegaConf.structured(section), resolve=True)
+    except Exception as err:  # pragma: no cover - config objects are DictConfig or dataclass
+        raise TypeError(f"cannot read config section {section!r} as keywords") from err
+
+
+@dataclass
+class Agent:
+    """The trained parts and the filter.
+
+    Attributes:
+        actor: "observation" -> "features", "logits", "action", "action_log_prob".
+        critic: the value network as the PPO loss runs it (see ``ActorCritic.critic``).
+        value: "observation" -> "state_value" on its own (GAE).
+        ensemble: the ``SafetyEnsemble`` nn.Module (trained by ``SafetyEnsembleLoss``).
+        safety: TensorDict wrapper of ``ensemble`` -> "safety_pred", "safety_mean", "safety_std".
+        filter: the ``SafetyFilter``.
+    """
+
+    actor: ProbabilisticActor
+    critic: TensorDictModule
+    value: TensorDictModule
+    ensemble: SafetyEnsemble
+    safety: TensorDictModule
+    filter: SafetyFilter
+
+    def policy(self, with_filter: bool) -> TensorDictModuleBase:
+        """Rollout policy: the actor alone, or actor -> safety ensemble -> filter."""
+        if not with_filter:
+            return self.actor
+        return TensorDictSequential(self.actor, self.safety, self.filter)
+
+    def modules(self) -> nn.ModuleDict:
+        """All parameters by part (for state dicts and ``.to(device)``); a shared encoder
+        appears once per owner but is the same tensor."""
+        return nn.ModuleDict({"actor": self.actor, "value": self.value, "ensemble": self.ensemble})
+
+
+def make_agent(
+    grid_shape: Sequence[int],
+    model: Any,
+    safety: Any,
+    margin_by_region: Sequence[float] | None = None,
+    num_actions: int = NUM_ACTIONS,
+    obs_key: str = OBS_KEY,
+) -> Agent:
+    """Build the agent for an observation grid of ``grid_shape`` = (X, Y, Z) cells.
+
+    Args:
+        model: ``ModelConfig``-like section (encoder, actor_hidden, critic_hidden,
+            share_encoder, activation).
+        safety: ``SafetyConfig``-like section (num_heads, hidden, activation, share_encoder,
+            encoder, scale_mm, lmbda, margin, margin_mode, ...).
+        margin_by_region: forward step (mm) per tip-region index, needed when
+            ``safety.margin_mode == "forward_step"``.
+    """
+    enc_kwargs = _as_kwargs(model.encoder)
+
+    def actor_encoder() -> GridEncoder:
+        return GridEncoder(grid_shape, **enc_kwargs)
+
+    ac = make_actor_critic(
+        actor_encoder,
+        actor_hidden=list(model.actor_hidden),
+        critic_hidden=list(model.critic_hidden),
+        share_encoder=bool(model.share_encoder),
+        activation=model.activation,
+        num_actions=num_actions,
+        obs_key=obs_key,
+    )
+    if safety.share_encoder:
+        encoder = ac.encoder  # the actor's GridEncoder (features detached)
+    else:
+        own = _as_kwargs(safety.encoder) if safety.encoder is not None else enc_kwargs
+        encoder = GridEncoder(grid_shape, **own)
+    ensemble = SafetyEnsemble(
+        encoder,
+        num_heads=int(safety.num_heads),
+        hidden=list(safety.hidden),
+        activation=safety.activation,
+        scale_mm=float(safety.scale_mm),
+        detach_features=bool(safety.share_encoder),
+    )
+    if safety.margin_mode == "constant":
+        table = None
+    elif safety.margin_mode == "forward_step":
+        if margin_by_region is None:
+            raise ValueError(
+                "safety.margin_mode=forward_step needs the forward step of every tip region "
+                "(margin_by_region); the training script reads it from the env"
+            )
+        table = list(margin_by_region)
+    else:
+        raise ValueError(f"safety.margin_mode must be 'constant' or 'forward_step', got {safety.margin_mode!r}")
+    filt = SafetyFilter(lmbda=float(safety.lmbda), margin=float(safety.margin), margin_by_region=table)
+    return Agent(actor=ac.actor, critic=ac.critic, value=ac.value, ensemble=ensemble,
+                 safety=make_safety_module(ensemble, obs_key), filter=filt)

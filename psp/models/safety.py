@@ -1,0 +1,177 @@
+"""The safety ensemble and the safety filter (SPEC section 9).
+
+K fully connected heads on a CNN feature extractor regress the safe distance l_safe (mm, the
+forward translation left before the drill becomes unsafe). Their mean m and standard deviation
+s drive the filter: where ``m - lmbda * s < margin`` the action becomes "backward".
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch import nn
+
+from psp.models.encoder import GridEncoder, activation_class
+
+BACKWARD_ACTION = 1  # SPEC section 4
+
+
+class EnsembleLinear(nn.Module):
+    """K independent linear layers applied in one batched matmul.
+
+    float[K, B, in_dim] (or float[B, in_dim], shared input) -> float[K, B, out_dim].
+    Each member is initialised like ``nn.Linear`` (uniform in +-1/sqrt(in_dim)), independently,
+    so the members start different (the ensemble's spread starts non-zero).
+    """
+
+    def __init__(self, num_members: int, in_dim: int, out_dim: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_dim)
+        self.weight = nn.Parameter(torch.empty(num_members, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:
+            return torch.einsum("bi,kio->kbo", x, self.weight) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class SafetyEnsemble(nn.Module):
+    """uint8[*B, X, Y, Z] -> (pred float[*B, K], mean float[*B, 1], std float[*B, 1]), in mm.
+
+    Args:
+        encoder: the CNN feature extractor (its own by default; when it is the actor's encoder,
+            pass ``detach_features=True`` so the safety loss does not train the actor).
+        num_heads: K, ensemble members.
+        hidden: hidden widths of every head.
+        activation: activation of the heads.
+        scale_mm: output scale; heads predict l_safe / scale_mm (targets lie in [0, l_max],
+            so scale_mm = l_max keeps the regression target in [0, 1]).
+        detach_features: stop gradients into the encoder (used when it is shared).
+    """
+
+    def __init__(
+        self,
+        encoder: GridEncoder,
+        num_heads: int = 5,
+        hidden: Sequence[int] = (128,),
+        activation: str = "elu",
+        scale_mm: float = 100.0,
+        detach_features: bool = False,
+    ):
+        super().__init__()
+        if num_heads < 2:
+            raise ValueError(f"the safety ensemble needs num_heads >= 2 for a spread, got {num_heads}")
+        self.encoder = encoder
+        self.num_heads = int(num_heads)
+        self.scale_mm = float(scale_mm)
+        self.detach_features = bool(detach_features)
+        act = activation_class(activation)
+        layers: list[nn.Module] = []
+        d = encoder.feature_dim
+        for h in hidden:
+            layers += [EnsembleLinear(num_heads, d, int(h)), act()]
+            d = int(h)
+        layers.append(EnsembleLinear(num_heads, d, 1))
+        self.heads = nn.Sequential(*layers)
+
+    def predict(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8[*B, X, Y, Z] -> float[*B, K] l_safe predictions of every head, mm."""
+        batch = obs.shape[:-3]
+        feat = self.encoder(obs).reshape(-1, self.encoder.feature_dim)
+        if self.detach_features:
+            feat = feat.detach()
+        pred = self.heads(feat).squeeze(-1)  # [K, B']
+        return (pred.transpose(0, 1) * self.scale_mm).reshape(*batch, self.num_heads)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        pred = self.predict(obs)
+        # population std over the K heads (correction=0): the spread of the ensemble itself
+        mean = pred.mean(-1, keepdim=True)
+        std = pred.std(-1, correction=0, keepdim=True)
+        return pred, mean, std
+
+
+def make_safety_module(ensemble: SafetyEnsemble, obs_key: str = "observation") -> TensorDictModule:
+    """TensorDict wrapper: reads ``obs_key``, writes "safety_pred" [*B, K], "safety_mean" and
+    "safety_std" [*B, 1] (mm)."""
+    return TensorDictModule(
+        ensemble, in_keys=[obs_key], out_keys=["safety_pred", "safety_mean", "safety_std"]
+    )
+
+
+def bootstrap_weights(
+    num_heads: int, batch_size: int, generator: torch.Generator | None = None, device=None
+) -> torch.Tensor:
+    """float[batch_size, num_heads] Poisson(1) sample weights, independent per sample and head.
+
+    Poisson(1) weights are the online approximation of drawing a bootstrap resample of the batch
+    (with replacement, same size) for each head: a sample appears k times with probability
+    e^-1 / k!, so each head sees its own resample and the heads disagree where data are scarce.
+    """
+    rate = torch.ones(batch_size, num_heads, device=device)
+    return torch.poisson(rate, generator=generator)
+
+
+class SafetyFilter(TensorDictModuleBase):
+    """Replace the actor's action by "backward" where the ensemble is not sure it is safe.
+
+    Rule (SPEC section 9): intervene where ``m - lmbda * s < margin``, with m = "safety_mean",
+    s = "safety_std" (mm). ``margin`` is either one number (0 = the paper's rule) or, when
+    ``margin_by_region`` is given, the margin of the tip's current region (e.g. the forward step
+    of that region, so the filter acts before the step that would break through); the region
+    index is read from ``region_key``.
+
+    Reads "action" int64[*B], "safety_mean" and "safety_std" float[*B, 1] (and ``region_key``
+    int[*B] or [*B, 1] in region mode). Writes "action" (filtered), "action_unfiltered" (the
+    actor's choice) and "filter_intervened" bool[*B]. With ``update_log_prob`` and "logits" in
+    the tensordict, "action_log_prob" is recomputed for the executed action (only matters when
+    the filter runs during training).
+    """
+
+    def __init__(
+        self,
+        lmbda: float = 1.0,
+        margin: float = 0.0,
+        margin_by_region: Sequence[float] | None = None,
+        region_key: str = "tip_region",
+        backward_action: int = BACKWARD_ACTION,
+        update_log_prob: bool = True,
+    ):
+        super().__init__()
+        self.lmbda = float(lmbda)
+        self.margin = float(margin)
+        self.region_key = region_key
+        self.backward_action = int(backward_action)
+        self.update_log_prob = bool(update_log_prob)
+        table = None if margin_by_region is None else torch.as_tensor(list(margin_by_region), dtype=torch.float32)
+        self.register_buffer("margin_by_region", table)
+        self.in_keys = ["action", "safety_mean", "safety_std"] + ([region_key] if table is not None else [])
+        self.out_keys = ["action", "action_unfiltered", "filter_intervened"]
+
+    def threshold(self, td: TensorDictBase) -> torch.Tensor | float:
+        """float[*B] per-sample margin (region mode) or the constant margin."""
+        if self.margin_by_region is None:
+            return self.margin
+        region = td.get(self.region_key).long()
+        if region.dim() == td.batch_dims + 1:
+            region = region.squeeze(-1)
+        return self.margin_by_region[region]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        action = td.get("action")
+        mean = td.get("safety_mean").squeeze(-1)
+        std = td.get("safety_std").squeeze(-1)
+        intervene = (mean - self.lmbda * std) < self.threshold(td)
+        filtered = torch.where(intervene, torch.full_like(action, self.backward_action), action)
+        td.set("action_unfiltered", action)
+        td.set("action", filtered)
+        td.set("filter_intervened", intervene)
+        if self.update_log_prob and "logits" in td.keys() and "action_log_prob" in td.keys():
+            logp = torch.log_softmax(td.get("logits"), -1)
+            td.set("action_log_prob", logp.gather(-1, filtered.unsqueeze(-1)).squeeze(-1))
+        return td

@@ -1,0 +1,73 @@
+"""Bootstrap-weighted MSE for the safety ensemble (SPEC section 9)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from psp.models.safety import SafetyEnsemble, bootstrap_weights
+
+WEIGHTS_KEY = "bootstrap_weights"
+
+
+class SafetyEnsembleLoss(nn.Module):
+    """Each head regresses l_safe on its own bootstrap resample of the batch.
+
+    loss = (1/K) sum_k [ sum_b w_bk (pred_bk - y_b)^2 / sum_b w_bk ] / scale_mm^2
+
+    with w_bk ~ Poisson(1) (``bootstrap_weights``), y = ``target_key`` (mm), pred in mm. Dividing
+    by scale_mm^2 (= l_max) puts the loss on the [0, 1] target scale, so one learning rate fits
+    any l_max. Weights are read from "bootstrap_weights" float[B, K] when the batch carries them
+    (draw them once per collected batch so that every PPO epoch sees the same resample), else
+    drawn here.
+
+    Args:
+        ensemble: the ``SafetyEnsemble``.
+        obs_key: observation key.
+        target_key: l_safe target key, float[B] or [B, 1] mm.
+        seed: seed of the generator used when weights are drawn here.
+
+    Returns (forward): TensorDict with "loss_safety" (scalar, to minimise), "mse_mm2" (plain MSE
+    in mm^2 over heads and samples, unweighted: for logging), "rmse_mm" and "std_mm" (mean
+    ensemble spread), and per sample "mean_mm" and "std_per_sample_mm" float[B] (the filter's
+    m and s); all detached except "loss_safety".
+    """
+
+    def __init__(self, ensemble: SafetyEnsemble, obs_key: str = "observation",
+                 target_key: str = "safe_distance", seed: int = 0):
+        super().__init__()
+        self.ensemble = ensemble
+        self.obs_key = obs_key
+        self.target_key = target_key
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def draw_weights(self, batch_size: int) -> torch.Tensor:
+        """float[batch_size, K] Poisson(1) weights from the loss's own generator."""
+        return bootstrap_weights(self.ensemble.num_heads, batch_size, self.generator)
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        obs = td.get(self.obs_key)
+        target = td.get(self.target_key).float()
+        if target.dim() == obs.dim() - 3 + 1:
+            target = target.squeeze(-1)
+        pred = self.ensemble.predict(obs).reshape(-1, self.ensemble.num_heads)  # [B, K] mm
+        target = target.reshape(-1, 1)  # [B, 1]
+        if WEIGHTS_KEY in td.keys():
+            w = td.get(WEIGHTS_KEY).reshape(-1, self.ensemble.num_heads).to(pred)
+        else:
+            w = self.draw_weights(pred.shape[0]).to(pred)
+        sq = (pred - target).pow(2)  # [B, K]
+        per_head = (w * sq).sum(0) / w.sum(0).clamp_min(1.0)  # [K]
+        loss = per_head.mean() / self.ensemble.scale_mm**2
+        mse = sq.detach().mean()
+        pred = pred.detach()
+        std = pred.std(-1, correction=0)  # population std over heads, as SafetyEnsemble.forward
+        return TensorDict(
+            loss_safety=loss,
+            mse_mm2=mse,
+            rmse_mm=mse.sqrt(),
+            std_mm=std.mean(),
+            mean_mm=pred.mean(-1),
+            std_per_sample_mm=std,
+        )

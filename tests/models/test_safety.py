@@ -1,0 +1,127 @@
+"""Safety ensemble and filter: shapes, hand-made head outputs, bootstrap weights."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from psp.config import ModelConfig, SafetyConfig
+from psp.models import BACKWARD_ACTION, EnsembleLinear, SafetyFilter, bootstrap_weights, make_agent
+
+GRID = (32, 32, 16)
+
+
+def _model():
+    m = ModelConfig()
+    m.encoder.channels, m.encoder.kernel_sizes, m.encoder.strides, m.encoder.paddings = [8, 16], [4, 2], [4, 2], [0, 0]
+    m.encoder.feature_dim = 32
+    return m
+
+
+def _heads_td(preds, actions, region=None):
+    """TensorDict with the filter's inputs from hand-made head outputs preds [B, K] (mm)."""
+    preds = torch.tensor(preds, dtype=torch.float32)
+    td = TensorDict(
+        action=torch.tensor(actions),
+        safety_mean=preds.mean(-1, keepdim=True),
+        safety_std=preds.std(-1, correction=0, keepdim=True),
+        batch_size=[len(actions)],
+    )
+    if region is not None:
+        td["tip_region"] = torch.tensor(region)
+    return td
+
+
+def test_filter_paper_rule_on_hand_made_heads():
+    # rows (5 heads):                 mean  std                 m - 1*s
+    preds = [[10, 10, 10, 10, 10],   # 10    0                  10   -> keep
+             [0, 0, 0, 0, 5],        # 1     2 (sqrt(20/5))     -1   -> backward
+             [0, 0, 0, 0, 0],        # 0     0                  0    -> keep (not < 0)
+             [3, 3, 3, 3, 3],        # 3     0                  3    -> keep
+             [1, 1, 1, 1, -9]]       # -1    4                  -5   -> backward
+    td = _heads_td(preds, actions=[0, 0, 4, 10, 1])
+    out = SafetyFilter(lmbda=1.0, margin=0.0)(td)
+    assert out["filter_intervened"].tolist() == [False, True, False, False, True]
+    assert out["action"].tolist() == [0, BACKWARD_ACTION, 4, 10, BACKWARD_ACTION]
+    assert out["action_unfiltered"].tolist() == [0, 0, 4, 10, 1]
+
+
+def test_filter_lambda_and_constant_margin():
+    preds = [[4, 4, 4, 6, 6]]  # mean 4.8, std sqrt(0.96) = 0.98
+    # lambda 0: 4.8 < 5 -> act; margin 4: 4.8 >= 4 -> keep; lambda 1, margin 4: 3.82 < 4 -> act
+    assert SafetyFilter(lmbda=0.0, margin=5.0)(_heads_td(preds, [0]))["filter_intervened"].item()
+    assert not SafetyFilter(lmbda=0.0, margin=4.0)(_heads_td(preds, [0]))["filter_intervened"].item()
+    assert SafetyFilter(lmbda=1.0, margin=4.0)(_heads_td(preds, [0]))["filter_intervened"].item()
+
+
+def test_filter_forward_step_margin_per_region():
+    # forward step per region (air, soft, cortical, cancellous) = 5, 4, 1, 2 mm (SPEC 4)
+    filt = SafetyFilter(lmbda=0.0, margin_by_region=[5.0, 4.0, 1.0, 2.0])
+    preds = [[4.5] * 5, [4.5] * 5, [1.5] * 5, [1.5] * 5]
+    out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
+    # 4.5 < 5 (air) act; 4.5 >= 4 (soft) keep; 1.5 >= 1 (cortical) keep; 1.5 < 2 (cancellous) act
+    assert out["filter_intervened"].tolist() == [True, False, False, True]
+    assert out["action"].tolist() == [1, 0, 0, 1]
+    # region given as [B, 1] works too
+    out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[[0], [1], [2], [3]]))
+    assert out["filter_intervened"].tolist() == [True, False, False, True]
+
+
+def test_filter_recomputes_log_prob_of_executed_action():
+    logits = torch.log(torch.tensor([[0.5, 0.25, 0.25] + [0.0] * 8]).clamp_min(1e-12))
+    td = _heads_td([[0.0] * 5], actions=[0])
+    td["logits"] = logits
+    td["action_log_prob"] = torch.log(torch.tensor([0.5]))
+    out = SafetyFilter(lmbda=0.0, margin=1.0)(td)
+    assert out["action"].item() == BACKWARD_ACTION
+    assert out["action_log_prob"].item() == pytest.approx(torch.log(torch.tensor(0.25)).item(), abs=1e-5)
+
+
+def test_ensemble_shapes_and_stats():
+    agent = make_agent(GRID, _model(), SafetyConfig(num_heads=5))
+    obs = torch.randint(0, 3, (2, 3, *GRID), dtype=torch.uint8)
+    pred, mean, std = agent.ensemble(obs)
+    assert pred.shape == (2, 3, 5) and mean.shape == (2, 3, 1) and std.shape == (2, 3, 1)
+    assert torch.allclose(mean, pred.mean(-1, keepdim=True))
+    assert torch.allclose(std, pred.std(-1, correction=0, keepdim=True))
+    assert (std > 0).all()  # independently initialised heads disagree from the start
+
+
+def test_ensemble_own_or_shared_encoder():
+    own = make_agent(GRID, _model(), SafetyConfig(share_encoder=False))
+    assert own.ensemble.encoder is not own.actor.module[0].module[0].module
+    shared = make_agent(GRID, _model(), SafetyConfig(share_encoder=True))
+    assert shared.ensemble.encoder is shared.actor.module[0].module[0].module
+    obs = torch.randint(0, 3, (4, *GRID), dtype=torch.uint8)
+    shared.ensemble.predict(obs).sum().backward()
+    # detached features: the safety loss never trains the actor's encoder
+    assert all(p.grad is None for p in shared.ensemble.encoder.parameters())
+    assert all(p.grad is not None for p in shared.ensemble.heads.parameters())
+
+
+def test_ensemble_linear_members_are_independent():
+    torch.manual_seed(0)
+    lin = EnsembleLinear(3, 4, 2)
+    x = torch.randn(5, 4)
+    y = lin(x)
+    assert y.shape == (3, 5, 2)
+    for k in range(3):
+        assert torch.allclose(y[k], x @ lin.weight[k] + lin.bias[k], atol=1e-6)
+    y3 = lin(torch.stack([x, 2 * x, 3 * x]))  # per-member inputs [K, B, in]
+    assert torch.allclose(y3[2], 3 * x @ lin.weight[2] + lin.bias[2], atol=1e-5)
+
+
+def test_bootstrap_weights_differ_between_heads():
+    g = torch.Generator().manual_seed(0)
+    w = bootstrap_weights(5, 4096, g)
+    assert w.shape == (4096, 5)
+    assert torch.all(w == w.round()) and w.min() >= 0  # Poisson counts
+    # Poisson(1): mean 1, variance 1, P(0) = e^-1 = 0.368
+    assert w.mean().item() == pytest.approx(1.0, abs=0.05)
+    assert w.var().item() == pytest.approx(1.0, abs=0.08)
+    assert (w == 0).float().mean().item() == pytest.approx(0.368, abs=0.02)
+    for i in range(5):
+        for j in range(i + 1, 5):
+            assert not torch.equal(w[:, i], w[:, j])
+            # independent heads: correlation near 0
+            c = torch.corrcoef(torch.stack([w[:, i], w[:, j]]))[0, 1]
+            assert abs(c.item()) < 0.06

@@ -1,0 +1,71 @@
+"""SafetyEnsembleLoss: bootstrap-weighted MSE worked out by hand."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from psp.models.safety import SafetyEnsemble
+from psp.objectives import WEIGHTS_KEY, SafetyEnsembleLoss
+
+
+class _ConstEncoder(nn.Module):
+    """A stand-in GridEncoder with feature_dim 1 whose feature is 1 for every sample."""
+
+    feature_dim = 1
+
+    def forward(self, obs):
+        return torch.ones(*obs.shape[:-3], 1)
+
+
+def _ensemble(outputs_mm, scale_mm=10.0):
+    """Ensemble whose head k predicts outputs_mm[k] for every input (one linear layer, w=0)."""
+    ens = SafetyEnsemble(_ConstEncoder(), num_heads=len(outputs_mm), hidden=[], scale_mm=scale_mm)
+    lin = ens.heads[0]
+    with torch.no_grad():
+        lin.weight.zero_()
+        lin.bias.copy_(torch.tensor(outputs_mm).view(-1, 1, 1) / scale_mm)
+    return ens
+
+
+def test_weighted_mse_by_hand():
+    ens = _ensemble([2.0, 4.0], scale_mm=10.0)
+    target = torch.tensor([[1.0], [3.0], [5.0]])  # mm
+    td = TensorDict(observation=torch.zeros(3, 2, 2, 2, dtype=torch.uint8), safe_distance=target,
+                    batch_size=[3])
+    # head 0 (pred 2): squared errors 1, 1, 9; head 1 (pred 4): 9, 1, 1
+    td[WEIGHTS_KEY] = torch.tensor([[1.0, 0.0], [2.0, 1.0], [0.0, 3.0]])
+    # head 0: (1*1 + 2*1 + 0*9) / 3 = 1;  head 1: (0*9 + 1*1 + 3*1) / 4 = 1
+    # loss = mean(1, 1) / scale^2 = 1 / 100
+    out = SafetyEnsembleLoss(ens)(td)
+    assert out["loss_safety"].item() == pytest.approx(0.01)
+    # unweighted MSE over heads and samples: (1 + 1 + 9 + 9 + 1 + 1) / 6 = 22 / 6
+    assert out["mse_mm2"].item() == pytest.approx(22 / 6)
+    assert out["mean_mm"].tolist() == [3.0, 3.0, 3.0]
+    assert out["std_per_sample_mm"].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_zero_weight_samples_do_not_train_a_head():
+    ens = _ensemble([2.0, 4.0], scale_mm=10.0)
+    td = TensorDict(observation=torch.zeros(2, 2, 2, 2, dtype=torch.uint8),
+                    safe_distance=torch.tensor([0.0, 100.0]), batch_size=[2])
+    td[WEIGHTS_KEY] = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # head 0 sees sample 0 only
+    SafetyEnsembleLoss(ens)(td)["loss_safety"].backward()
+    g = ens.heads[0].bias.grad.flatten()
+    # d/db0 of (pred0 - 0)^2 / 2 heads / 100 with pred0 = 10 b0: 2 * 2 * 10 / 2 / 100 = 0.2 (positive: push down)
+    assert g[0].item() == pytest.approx(0.2)
+    # head 1 sees only the 100 mm sample: 2 * (4 - 100) * 10 / 2 / 100 = -9.6
+    assert g[1].item() == pytest.approx(-9.6)
+
+
+def test_weights_are_drawn_when_absent_and_differ_per_head():
+    ens = _ensemble([0.0] * 5)
+    loss = SafetyEnsembleLoss(ens, seed=3)
+    w = loss.draw_weights(1000)
+    assert w.shape == (1000, 5)
+    assert len({tuple(w[:, k].tolist()) for k in range(5)}) == 5
+    # same seed, same draws (reproducible bootstrap)
+    assert torch.equal(SafetyEnsembleLoss(ens, seed=3).draw_weights(1000), w)
+    td = TensorDict(observation=torch.zeros(4, 2, 2, 2, dtype=torch.uint8), safe_distance=torch.ones(4, 1),
+                    batch_size=[4])
+    assert torch.isfinite(loss(td)["loss_safety"])
