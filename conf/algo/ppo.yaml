@@ -1,0 +1,22 @@
+# PPO with GAE (torchrl ClipPPOLoss + GAE; keys under loss/gae are their keywords).
+total_frames: 2000000
+frames_per_batch: 4096     # a multiple of env.num_envs
+ppo_epochs: 4
+minibatch_size: 1024
+lr: 3.0e-4
+lr_schedule: linear        # constant | linear | cosine
+lr_end_factor: 0.1
+adam_eps: 1.0e-5
+max_grad_norm: 0.5
+reward_scale: 1.0
+loss:
+  clip_epsilon: 0.2
+  entropy_coeff: 0.01
+  critic_coeff: 0.5
+  loss_critic_type: smooth_l1
+  normalize_advantage: true
+  clip_value: null
+gae:
+  gamma: 0.99
+  lmbda: 0.95
+  average_gae: false

@@ -1,0 +1,42 @@
+# Root of the training config: python -m psp.train +experiment=individual human=Duke
+# Schemas: psp/config.py (typed; a misspelt key or a wrong type fails at start, naming it).
+# Groups: anatomy (which humans, levels, sides), env (simulator + observation preset),
+# model (actor-critic CNN preset), algo (PPO), safety (ensemble + filter), logger,
+# experiment (+experiment=individual|crossval|smoke: small deltas over these defaults).
+defaults:
+  - train_schema
+  - anatomy: synthetic
+  - env: cpu
+  - model: cpu
+  - algo: ppo
+  - safety: ensemble
+  - logger: default
+  - _self_
+
+protocol: individual  # individual | crossval | smoke (set by the experiment files)
+human: null           # individual / smoke: required, one of anatomy.humans
+holdout: null         # crossval: required, one of anatomy.humans
+seed: 0
+device: cpu
+num_threads: 1        # torch CPU threads; the CPU is shared, keep it at 1-2
+resume: null          # a run folder: continue it from checkpoints/last.pt
+
+checkpoint:
+  every_batches: 10
+  best_metric: train/return
+  best_mode: max
+
+evaluation:
+  episodes: 200       # SPEC section 10
+  num_envs: 50
+  deterministic: true
+
+hydra:
+  run:
+    # protocol__human__seed__timestamp; resume=<folder> continues in that folder
+    dir: ${psp_run_dir:${resume},runs/${protocol}__${psp_run_tag:${protocol},${human},${holdout}}__${seed}__${now:%Y%m%d-%H%M%S}}
+  sweep:
+    dir: multirun/${now:%Y%m%d-%H%M%S}
+    subdir: ${protocol}__${psp_run_tag:${protocol},${human},${holdout}}__${seed}
+  job:
+    chdir: false

@@ -1,0 +1,15 @@
+# Safety ensemble (K heads regressing l_safe in mm, own CNN by default) and the filter.
+num_heads: 5
+hidden: [128, 128]
+activation: elu
+share_encoder: false       # true: read the actor's CNN features (detached)
+encoder: null              # own CNN's architecture; null = the same as model.encoder
+scale_mm: 100.0            # heads predict l_safe / scale_mm; = env l_max
+lr: 3.0e-4
+max_grad_norm: 1.0
+epochs: 1                  # ensemble passes over each batch
+lmbda: 1.0                 # filter: backward where mean - lmbda * std < margin
+margin: 0.0                # mm; 0 = the paper's rule
+margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region)
+filter_during_training: false
+eval_lmbdas: []            # extra lambdas evaluated at the end (no retraining)

@@ -1,0 +1,176 @@
+"""Typed schemas of the training config (``conf/config.yaml``), registered in Hydra's ConfigStore.
+
+Every field is documented where it is defined. The schema is the first entry of the defaults
+list, so a misspelt key (``algo.lrr=1``) or a wrong type (``algo.total_frames=many``) fails at
+start with the key's full name. The ``env`` and ``anatomy`` groups belong to the simulator and
+anatomy packages: they are typed here as open nodes and checked by the constructors they
+instantiate (their keys are those constructors' keyword arguments).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+PROTOCOLS = ("individual", "crossval", "smoke")
+
+
+@dataclass
+class EncoderConfig:
+    """``psp.models.GridEncoder`` keywords (the grid shape comes from the env's spec)."""
+
+    channels: list[int] = field(default_factory=lambda: [16, 32, 32])  # Conv3d output channels
+    kernel_sizes: list[int] = field(default_factory=lambda: [3, 3, 3])  # one kernel edge per layer
+    strides: list[int] = field(default_factory=lambda: [2, 2, 2])  # one stride per layer
+    paddings: list[int] = field(default_factory=lambda: [1, 1, 1])  # one padding per layer
+    feature_dim: int = 128  # width of the fully connected layer after the convs
+    encoding: str = "onehot"  # "onehot" (drill, surface channels) or "embedding"
+    embedding_dim: int = 4  # channels of the "embedding" encoding
+    activation: str = "elu"  # relu | elu | tanh | silu
+
+
+@dataclass
+class ModelConfig:
+    """Actor-critic (``psp.models.make_actor_critic``)."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    actor_hidden: list[int] = field(default_factory=lambda: [128])  # hidden widths of the policy head
+    critic_hidden: list[int] = field(default_factory=lambda: [128])  # hidden widths of the value head
+    share_encoder: bool = True  # one CNN for actor and critic (half the conv work)
+    activation: str = "elu"  # activation of the heads
+
+
+@dataclass
+class SafetyConfig:
+    """Safety ensemble, its optimiser and the filter (SPEC section 9)."""
+
+    num_heads: int = 5  # K ensemble members
+    hidden: list[int] = field(default_factory=lambda: [128, 128])  # hidden widths of every head
+    activation: str = "elu"
+    share_encoder: bool = False  # read the actor's CNN features (detached) instead of an own CNN
+    encoder: EncoderConfig | None = None  # architecture of the own CNN; null = model.encoder's
+    scale_mm: float = 100.0  # output scale of the heads; set to the env's l_max
+    lr: float = 3e-4  # Adam learning rate of the ensemble's own optimiser
+    max_grad_norm: float = 1.0  # gradient clipping of the ensemble
+    epochs: int = 1  # passes of the ensemble over each collected batch (minibatches of algo.minibatch_size)
+    lmbda: float = 1.0  # filter: intervene where mean - lmbda * std < margin
+    margin: float = 0.0  # filter margin in mm (0 = paper) when margin_mode = constant
+    margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region)
+    filter_during_training: bool = False  # run the filter inside the training rollouts
+    eval_lmbdas: list[float] = field(default_factory=list)  # extra lambdas for the final evaluation
+
+
+@dataclass
+class PPOLossConfig:
+    """``torchrl.objectives.ClipPPOLoss`` keywords."""
+
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 0.5
+    loss_critic_type: str = "smooth_l1"  # l2 | l1 | smooth_l1
+    normalize_advantage: bool = True
+    clip_value: float | None = None  # value clipping around the old value; null = off
+
+
+@dataclass
+class GAEConfig:
+    """``torchrl.objectives.value.GAE`` keywords."""
+
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    average_gae: bool = False
+
+
+@dataclass
+class AlgoConfig:
+    """PPO schedule."""
+
+    total_frames: int = 2_000_000  # env steps (all envs together) to collect
+    frames_per_batch: int = 4096  # env steps per collected batch (a multiple of the env's batch size)
+    ppo_epochs: int = 4  # passes over each batch
+    minibatch_size: int = 1024  # samples per gradient step
+    lr: float = 3e-4  # Adam learning rate of actor and critic
+    lr_schedule: str = "linear"  # constant | linear | cosine (over total_frames)
+    lr_end_factor: float = 0.1  # final lr = lr * lr_end_factor (linear, cosine)
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 0.5  # gradient clipping of actor and critic
+    reward_scale: float = 1.0  # rewards are multiplied by this before GAE
+    loss: PPOLossConfig = field(default_factory=PPOLossConfig)
+    gae: GAEConfig = field(default_factory=GAEConfig)
+
+
+@dataclass
+class LoggerConfig:
+    """Metrics: CSV always; wandb offline unless mode = online (needs an account) or disabled."""
+
+    mode: str = "offline"  # offline | online | disabled (wandb)
+    project: str = "psp"  # wandb project
+    entity: str | None = None  # wandb entity (team); null = your default
+    log_every_batches: int = 1  # write metrics every n collected batches
+    progress_bar: bool = True  # tqdm bar with frames/s, reward, safe rate
+
+
+@dataclass
+class CheckpointConfig:
+    """Checkpoints (``last.pt`` and ``best.pt`` in the run folder, written atomically)."""
+
+    every_batches: int = 10  # write last.pt every n batches (and at the end)
+    best_metric: str = "train/return"  # metric that selects best.pt (mean return of finished episodes)
+    best_mode: str = "max"  # max | min
+
+
+@dataclass
+class EvaluationConfig:
+    """Final evaluation (SPEC section 10), without and with the filter."""
+
+    episodes: int = 200  # trajectories per policy
+    num_envs: int = 50  # parallel envs of the evaluation env
+    deterministic: bool = True  # argmax actions (else sample)
+
+
+@dataclass
+class TrainConfig:
+    """Root of ``conf/config.yaml``."""
+
+    protocol: str = "individual"  # individual | crossval | smoke
+    human: str | None = None  # individual/smoke: the human to train and test on
+    holdout: str | None = None  # crossval: the human to test on (train on the others)
+    seed: int = 0
+    device: str = "cpu"  # torch device of env, models and losses
+    num_threads: int = 1  # torch CPU threads (keep small on a shared machine)
+    resume: str | None = None  # a run folder: continue from its last.pt
+    anatomy: Any = None  # anatomy source (group conf/anatomy); keys = its builder's keywords
+    env: Any = None  # simulator/env (group conf/env); keys = its constructor's keywords
+    model: ModelConfig = field(default_factory=ModelConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+
+def _run_tag(protocol: str, human: str | None, holdout: str | None) -> str:
+    """The human part of a run folder's name: the holdout for crossval, else the human."""
+    tag = holdout if protocol == "crossval" else human
+    return str(tag) if tag else "none"
+
+
+def _run_dir(resume: str | None, default: str) -> str:
+    """``resume`` (an existing run folder) when set, else the new run folder's pattern."""
+    return str(resume) if resume else default
+
+
+def register_configs() -> None:
+    """Register the schema and the resolvers used by ``conf/config.yaml`` (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    if not OmegaConf.has_resolver("psp_run_tag"):
+        OmegaConf.register_new_resolver("psp_run_tag", _run_tag)
+    if not OmegaConf.has_resolver("psp_run_dir"):
+        OmegaConf.register_new_resolver("psp_run_dir", _run_dir)
+
+
+register_configs()
