@@ -1,0 +1,265 @@
+"""Gold-standard planner on hand-built vertebra phantoms with hand-computed answers.
+
+The phantom (1 mm voxels unless stated; W frame, midline x = 0):
+- body: box x in [-20, 20], y in [10, 40], z in [-12, 12], 1 mm cortex, cancellous inside;
+- posterior arch ("lamina"): box x in [-16, 16], y in [-18, -10], z in [-10, 10], same shell;
+- two pedicles: cylinders of radius R (default 4 mm) around axes through (+-10, 0, 0) pointing
+  straight anterior (or converging by ``transverse_deg``), joining lamina and body, with a
+  1 mm cortex and a cancellous core that runs on into the lamina's and the body's cancellous;
+- canal (no-go): vertical cylinder radius 5 at (0, 0), medial to both pedicles;
+- an "aorta" (no-go) box in front of the body, muscle (preserve) y in [-50, -18), fat around.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from psp.anatomy import planner as planner_mod
+from psp.anatomy.grid import LabelGrid
+from psp.anatomy.instance import GoldStandard, VertebraAnatomy
+from psp.anatomy.labels import CANCELLOUS, CORTICAL, FREE, NOGO, PRESERVE
+from psp.anatomy.planner import (
+    GoldStandardPlanner,
+    find_pedicle_region,
+    gs_angles,
+    plan_gold_standard,
+)
+from psp.sim.cylinder import axial_ticks, cylinder_labels, disk_pattern, disk_size
+from psp.sim.frames import frame_from_direction
+from psp.sim.grids import GridBank
+from psp.sim.measure import cancellous_length, is_safe, preserve_length
+
+
+def make_phantom(spacing: float = 1.0, r_ped: float = 4.0, transverse_deg: float = 0.0,
+                 shift=(0.0, 0.0, 0.0), nogo_sphere=None) -> VertebraAnatomy:
+    s, cortex = spacing, 1.0
+    xs = np.arange(-35, 35 + 1e-9, s)
+    ys = np.arange(-65, 55 + 1e-9, s)
+    zs = np.arange(-20, 20 + 1e-9, s)
+    X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
+    lab = np.zeros(X.shape, np.uint8)
+    lab[(np.abs(X) <= 30) & (Y >= -60) & (Y <= 50) & (np.abs(Z) <= 18)] = FREE
+    lab[(np.abs(X) <= 30) & (Y >= -50) & (Y < -18) & (np.abs(Z) <= 15)] = PRESERVE
+
+    def box(x0, x1, y0, y1, z0, z1, c):
+        return (X >= x0 + c) & (X <= x1 - c) & (Y >= y0 + c) & (Y <= y1 - c) & (Z >= z0 + c) & (Z <= z1 - c)
+
+    outer = box(-20, 20, 10, 40, -12, 12, 0) | box(-16, 16, -18, -10, -10, 10, 0)
+    inner = box(-20, 20, 10, 40, -12, 12, cortex) | box(-16, 16, -18, -10, -10, 10, cortex)
+    t = math.radians(transverse_deg)
+    for sign in (1, -1):
+        ux, uy = -sign * math.sin(t), math.cos(t)
+        px = X - sign * 10.0
+        along = px * ux + Y * uy
+        rad = np.sqrt((px - along * ux) ** 2 + (Y - along * uy) ** 2 + Z**2)
+        seg = np.abs(along) <= 11.0 / uy
+        outer |= seg & (rad <= r_ped)
+        inner |= seg & (rad <= r_ped - cortex)
+    lab[outer] = CORTICAL
+    lab[inner] = CANCELLOUS
+    lab[(np.hypot(X, Y) <= 5.0) & (np.abs(Z) <= 18) & ~outer] = NOGO
+    lab[(Y > 40) & (Y <= 48) & (np.abs(X) <= 10) & (np.abs(Z) <= 12)] = NOGO
+    if nogo_sphere is not None:
+        c, r = nogo_sphere
+        lab[(X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2 <= r**2] = NOGO
+    origin = np.array([xs[0], ys[0], zs[0]]) + np.asarray(shift)
+    return VertebraAnatomy("phantom", "L3", LabelGrid(lab, spacing=s, origin=origin), float(shift[0]))
+
+
+def drill_labels(anat: VertebraAnatomy, gs: GoldStandard, length: float = 200.0) -> tuple[torch.Tensor, float]:
+    """Labels of the GS drill (tip at the exit, L behind) with the simulator's sampling."""
+    bank = GridBank([anat.grid])
+    h = 0.5 * anat.grid.spacing
+    rot = frame_from_direction(torch.tensor(gs.direction, dtype=torch.float32).view(1, 3))
+    disk = disk_pattern(disk_size(gs.d_mm, anat.grid.spacing))
+    lab = cylinder_labels(bank, torch.zeros(1, dtype=torch.int64), torch.tensor(gs.exit, dtype=torch.float32).view(1, 3),
+                          rot, torch.tensor([gs.d_mm / 2]), axial_ticks(0.0, length, h), disk)
+    return lab, h
+
+
+def crossing(gs: GoldStandard, y: float) -> np.ndarray:
+    """Where the GS axis crosses the coronal plane at y."""
+    return gs.exit + (y - gs.exit[1]) / gs.direction[1] * gs.direction
+
+
+@pytest.fixture(scope="module")
+def straight():
+    anat = make_phantom()
+    pl = GoldStandardPlanner(cache_dir="")
+    return anat, {side: pl.plan(anat, side) for side in ("left", "right")}
+
+
+def test_straight_pedicle_pw_and_gs(straight):
+    anat, gs = straight
+    g = gs["left"]
+    # Pedicle radius 4: PW = 8 mm in the continuum. Nearest-voxel sampling of a digital disk of
+    # voxel centres within 4 mm keeps only radius ~3.5 (a sample at (3.5, 0.5) rounds to the
+    # voxel (4, 1) at 4.12 mm, outside), so at 1 mm PW lies in [8 - 1 voxel, 8].
+    assert 7.0 <= g.pw_mm <= 8.0
+    assert g.d_mm == pytest.approx(0.7 * g.pw_mm)
+    # Along the pedicle: d/2 <= 2.8 leaves 1.2 mm of play per side over the 22 mm pedicle,
+    # so the axis stays within a few degrees of +y and crosses y = 0 near (10, 0, 0).
+    assert abs(g.transverse_deg) <= 3.0 and abs(g.sagittal_deg) <= 3.0
+    assert np.linalg.norm(crossing(g, 0.0) - [10.0, 0.0, 0.0]) <= 4.0 - g.d_mm / 2 + 0.5
+    # Cancellous voxel centres along the axis: lamina y = -17..-11, pedicle core -10..10, body
+    # 11..39 -> y = -17..39 = 57 voxels = 57 mm; the drill hugs the core (radius 3 > d/2).
+    assert g.ideal_penetration_mm == pytest.approx(57.0, abs=1.0)
+    # Muscle voxel centres y = -50..-19 -> 32 mm of preserve.
+    assert g.ideal_damage_mm == pytest.approx(32.0, abs=0.5)
+    # The tip stops in the anterior cortex (voxel centres y = 40, covering 39.5..40.5) before
+    # the tip disk would leave bone; the entry is the first cancellous voxel, y = -17 (+-0.5).
+    assert 39.0 <= g.exit[1] <= 40.5
+    assert g.entry[1] == pytest.approx(-17.0, abs=0.6)
+    assert np.allclose(g.direction, (g.exit - g.entry) / np.linalg.norm(g.exit - g.entry), atol=1e-6)
+
+
+def test_every_gs_is_safe_on_its_side_and_through_the_pedicle(straight):
+    anat, gs = straight
+    region_y = find_pedicle_region(anat, "left", cache_dir="").isthmus_y
+    assert -11.0 <= region_y <= 11.0  # the isthmus is in the pedicle (y in [-10, 10])
+    for side, sign in (("left", 1), ("right", -1)):
+        g = gs[side]
+        lab, h = drill_labels(anat, g)
+        assert bool(is_safe(lab)[0])
+        # the planner's numbers are the simulator's numbers for the same cylinder
+        assert float(cancellous_length(lab, h)[0]) == pytest.approx(g.ideal_penetration_mm, abs=1e-3)
+        assert float(preserve_length(lab, h)[0]) == pytest.approx(g.ideal_damage_mm, abs=1e-3)
+        assert sign * g.entry[0] > 0 and sign * crossing(g, region_y)[0] > 0
+        c = crossing(g, 0.0)
+        assert math.hypot(c[0] - sign * 10.0, c[2]) <= 4.0 - g.d_mm / 2 + 0.5
+    # mirror symmetry of the phantom -> mirrored GS
+    assert gs["right"].pw_mm == pytest.approx(gs["left"].pw_mm, abs=1e-6)
+    assert gs["right"].ideal_penetration_mm == pytest.approx(gs["left"].ideal_penetration_mm, abs=0.6)
+
+
+def test_oblique_pedicle_angle_is_found():
+    # Pedicles converging by 15 degrees: the GS follows them (play of +-1.2 mm over the pedicle
+    # allows a few degrees either way); right side mirrors left. An oblique digital cylinder is
+    # rougher: a sample can be up to sqrt(3)/2 voxel from its nearest voxel centre, so PW may
+    # lose up to 2 * 0.87 mm: PW in [8 - 2 voxels, 8].
+    anat = make_phantom(transverse_deg=15.0)
+    pl = GoldStandardPlanner(cache_dir="")
+    for side, sign in (("left", 1), ("right", -1)):
+        g = pl.plan(anat, side)
+        assert 6.0 <= g.pw_mm <= 8.0
+        assert g.transverse_deg == pytest.approx(15.0, abs=4.0)
+        assert abs(g.sagittal_deg) <= 4.0
+        assert sign * g.direction[0] < 0  # converges toward the midline
+        assert bool(is_safe(drill_labels(anat, g)[0])[0])
+
+
+@pytest.mark.parametrize("r_ped", [3.0, 5.0])
+def test_pw_follows_pedicle_radius(r_ped):
+    # PW = 2 R minus at most one voxel of nearest-voxel loss (see the straight test).
+    g = plan_gold_standard(make_phantom(r_ped=r_ped), "left", cache_dir="")
+    assert 2 * r_ped - 1.0 <= g.pw_mm <= 2 * r_ped
+
+
+def test_finer_grid_is_closer_to_the_continuum():
+    # At 0.5 mm the voxel loss halves: PW in [7.5, 8]; penetration: cancellous centres
+    # y = -17..39 at 0.5 mm cover 56.5 mm.
+    g = plan_gold_standard(make_phantom(spacing=0.5), "left", cache_dir="")
+    assert 7.5 <= g.pw_mm <= 8.0
+    assert g.ideal_penetration_mm == pytest.approx(56.5, abs=0.75)
+
+
+def test_nogo_in_the_body_is_avoided():
+    # A no-go ball (radius 4) in the body right on the straight path at y = 30: the GS must stay
+    # safe, so it stops short of it or passes beside it, and loses penetration.
+    anat = make_phantom(nogo_sphere=((10.0, 30.0, 0.0), 4.0))
+    g = plan_gold_standard(anat, "left", cache_dir="")
+    lab, _ = drill_labels(anat, g)
+    assert bool(is_safe(lab)[0])
+    assert g.ideal_penetration_mm < 57.0 - 0.5
+
+
+def test_translation_invariance(straight):
+    # Moving the whole grid (and the midline) moves the GS and nothing else.
+    anat0, gs0 = straight
+    shift = np.array([3.3, -7.0, 2.0])
+    g = plan_gold_standard(make_phantom(shift=shift), "left", cache_dir="")
+    assert g.pw_mm == pytest.approx(gs0["left"].pw_mm, abs=0.05)
+    assert g.ideal_penetration_mm == pytest.approx(gs0["left"].ideal_penetration_mm, abs=0.6)
+    assert np.allclose(g.exit - shift, gs0["left"].exit, atol=1.5)
+
+
+def test_plan_instances_share_the_grid(straight):
+    anat, gs = straight
+    inst = planner_mod.plan_instances(anat, cache_dir="")
+    assert [i.side for i in inst] == ["left", "right"]
+    assert inst[0].grid is anat.grid and inst[1].grid is anat.grid
+    assert inst[0].gs.pw_mm == pytest.approx(gs["left"].pw_mm)
+
+
+def test_no_bone_on_a_side_is_a_clear_error():
+    anat = make_phantom()
+    lab = anat.grid.labels.copy()
+    x = anat.grid.origin[0] + anat.grid.spacing * np.arange(lab.shape[0])
+    side = lab[x > 0]
+    side[(side == CORTICAL) | (side == CANCELLOUS)] = FREE
+    lab[x > 0] = side
+    broken = VertebraAnatomy("phantom", "L3", LabelGrid(lab, anat.grid.spacing, anat.grid.origin), 0.0)
+    with pytest.raises(ValueError, match=r"phantom/L3/left: no bone on the left side"):
+        plan_gold_standard(broken, "left", cache_dir="")
+    with pytest.raises(ValueError, match="side must be one of"):
+        plan_gold_standard(anat, "middle", cache_dir="")
+    empty = VertebraAnatomy("phantom", "L3", LabelGrid(np.zeros((5, 5, 5), np.uint8), 1.0), 0.0)
+    with pytest.raises(ValueError, match="no bone"):
+        plan_gold_standard(empty, "right", cache_dir="")
+
+
+def test_pedicle_without_body_connection_is_a_clear_error():
+    # Cut both pedicles (a 2 mm soft-tissue gap at y in [-1, 1]): no bone bridge on either side.
+    anat = make_phantom()
+    lab = anat.grid.labels.copy()
+    y = anat.grid.origin[1] + anat.grid.spacing * np.arange(lab.shape[1])
+    gap = lab[:, (y >= -1) & (y <= 1)]
+    gap[(gap == CORTICAL) | (gap == CANCELLOUS)] = FREE
+    lab[:, (y >= -1) & (y <= 1)] = gap
+    cut = VertebraAnatomy("phantom", "L3", LabelGrid(lab, anat.grid.spacing, anat.grid.origin), 0.0)
+    with pytest.raises(ValueError, match="phantom/L3/right: no pedicle found"):
+        plan_gold_standard(cut, "right", cache_dir="")
+
+
+def test_results_are_cached(tmp_path, monkeypatch, straight):
+    anat, gs = straight
+    pl = GoldStandardPlanner(cache_dir=tmp_path)
+    first = pl.plan(anat, "left")
+    files = list(tmp_path.glob("gs_*.json"))
+    assert len(files) == 1
+    # second call must come from the cache: the search is not run again
+    monkeypatch.setattr(GoldStandardPlanner, "_plan", lambda *a, **k: pytest.fail("cache miss"))
+    again = pl.plan(anat, "left")
+    assert again.pw_mm == first.pw_mm and np.array_equal(again.exit, first.exit)
+    # another config is another key
+    assert GoldStandardPlanner(cache_dir=tmp_path, diameter_ratio=0.6).cache_key(anat, "left") != pl.cache_key(anat, "left")
+    # a corrupt cache file is recomputed, not trusted
+    files[0].write_text("{not json")
+    monkeypatch.undo()
+    fixed = pl.plan(anat, "left")
+    assert fixed.pw_mm == pytest.approx(first.pw_mm)
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="diameter_ratio"):
+        GoldStandardPlanner(diameter_ratio=1.5)
+    with pytest.raises(ValueError, match="sagittal_range_deg"):
+        GoldStandardPlanner(sagittal_range_deg=(10.0, -10.0))
+
+
+@settings(max_examples=50, deadline=None)
+@given(t=st.floats(-60, 60), a=st.floats(-60, 60), side=st.sampled_from(["left", "right"]))
+def test_angle_convention_roundtrip(t, a, side):
+    # u = (-sign sin t cos a, cos t cos a, sin a) has transverse t (toward the midline) and sagittal a.
+    sign = 1 if side == "left" else -1
+    u = planner_mod._direction(torch.tensor([t], dtype=torch.float64), torch.tensor([a], dtype=torch.float64), sign)[0].numpy()
+    tr, sg = gs_angles(u, side)
+    assert tr == pytest.approx(t, abs=1e-6) and sg == pytest.approx(a, abs=1e-6)
+    # left side, pointing toward -x (the midline) = positive convergence
+    assert gs_angles(np.array([-math.sin(0.2), math.cos(0.2), 0.0]), "left")[0] == pytest.approx(math.degrees(0.2))
