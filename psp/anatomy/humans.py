@@ -41,39 +41,40 @@ SEXES = ("male", "female")
 
 # Per-level reference morphometry for the reference man (scale 1). Pedicle width, transverse
 # angle, pedicle height, body and canal size: Zindrick et al. 1987 and SPEC section 13.
-# L5 pedicle height 16 mm (reported 14-19 mm): a round cylinder through an elliptic pedicle
-# is limited by min(width, height), so a lower height would cap the measured L5 width.
+# L5 pedicle height 17 mm (Zindrick's mean is about 14): a round cylinder through an elliptic
+# pedicle is limited by min(width, height), so a lower height would cap the measured L5 pedicle
+# width (the largest safe cylinder, SPEC section 12) far below the 18 mm of the literature.
 # The other rows are plausible textbook values (disc heights, processes, psoas size).
 REFERENCE_MORPHOMETRY: dict[str, dict[str, float]] = {
-    "L1": dict(pedicle_width_mm=8.7, pedicle_height_mm=15.4, transverse_deg=11.0,
+    "L1": dict(pedicle_length_mm=17.0, pedicle_width_mm=8.7, pedicle_height_mm=15.4, transverse_deg=11.0,
                body_width_mm=40.0, body_depth_mm=33.0, body_height_mm=24.0,
                canal_width_mm=22.0, canal_depth_mm=18.0, disc_above_mm=7.5, disc_below_mm=9.0,
                lamina_thickness_mm=6.0, spinous_length_mm=28.0, spinous_height_mm=18.0,
-               transverse_process_length_mm=16.0, psoas_radius_mm=8.0, muscle_depth_mm=30.0),
-    "L2": dict(pedicle_width_mm=8.9, pedicle_height_mm=15.0, transverse_deg=12.0,
+               transverse_process_length_mm=16.0, psoas_radius_mm=8.0, muscle_depth_mm=27.0),
+    "L2": dict(pedicle_length_mm=17.0, pedicle_width_mm=8.9, pedicle_height_mm=15.0, transverse_deg=12.0,
                body_width_mm=42.5, body_depth_mm=34.0, body_height_mm=25.0,
                canal_width_mm=23.0, canal_depth_mm=17.5, disc_above_mm=9.0, disc_below_mm=10.0,
                lamina_thickness_mm=6.0, spinous_length_mm=30.0, spinous_height_mm=20.0,
-               transverse_process_length_mm=20.0, psoas_radius_mm=11.0, muscle_depth_mm=33.0),
-    "L3": dict(pedicle_width_mm=10.3, pedicle_height_mm=14.9, transverse_deg=14.0,
+               transverse_process_length_mm=20.0, psoas_radius_mm=11.0, muscle_depth_mm=30.0),
+    "L3": dict(pedicle_length_mm=17.0, pedicle_width_mm=10.3, pedicle_height_mm=14.9, transverse_deg=14.0,
                body_width_mm=45.0, body_depth_mm=35.0, body_height_mm=26.0,
                canal_width_mm=24.0, canal_depth_mm=17.0, disc_above_mm=10.0, disc_below_mm=11.0,
                lamina_thickness_mm=6.5, spinous_length_mm=30.0, spinous_height_mm=21.0,
-               transverse_process_length_mm=24.0, psoas_radius_mm=14.0, muscle_depth_mm=36.0),
-    "L4": dict(pedicle_width_mm=12.9, pedicle_height_mm=15.0, transverse_deg=18.0,
+               transverse_process_length_mm=24.0, psoas_radius_mm=14.0, muscle_depth_mm=33.0),
+    "L4": dict(pedicle_length_mm=16.5, pedicle_width_mm=12.9, pedicle_height_mm=15.0, transverse_deg=18.0,
                body_width_mm=47.5, body_depth_mm=36.0, body_height_mm=27.0,
                canal_width_mm=25.5, canal_depth_mm=16.5, disc_above_mm=11.0, disc_below_mm=11.5,
                lamina_thickness_mm=7.0, spinous_length_mm=28.0, spinous_height_mm=20.0,
-               transverse_process_length_mm=20.0, psoas_radius_mm=17.0, muscle_depth_mm=39.0),
-    "L5": dict(pedicle_width_mm=18.0, pedicle_height_mm=16.0, transverse_deg=30.0,
+               transverse_process_length_mm=20.0, psoas_radius_mm=17.0, muscle_depth_mm=36.0),
+    "L5": dict(pedicle_length_mm=16.0, pedicle_width_mm=18.0, pedicle_height_mm=17.0, transverse_deg=30.0,
                body_width_mm=50.0, body_depth_mm=37.0, body_height_mm=28.0,
                canal_width_mm=27.0, canal_depth_mm=16.0, disc_above_mm=11.5, disc_below_mm=10.5,
                lamina_thickness_mm=7.0, spinous_length_mm=24.0, spinous_height_mm=17.0,
-               transverse_process_length_mm=14.0, psoas_radius_mm=19.0, muscle_depth_mm=42.0),
+               transverse_process_length_mm=14.0, psoas_radius_mm=19.0, muscle_depth_mm=39.0),
 }
 
 # Fields of LevelMorphometry that scale with vertebral size (everything bony and the discs).
-_SCALED = ("pedicle_width_mm", "pedicle_height_mm", "body_width_mm", "body_depth_mm",
+_SCALED = ("pedicle_length_mm", "pedicle_width_mm", "pedicle_height_mm", "body_width_mm", "body_depth_mm",
            "body_height_mm", "canal_width_mm", "canal_depth_mm", "disc_above_mm", "disc_below_mm",
            "lamina_thickness_mm", "spinous_length_mm", "spinous_height_mm",
            "transverse_process_length_mm", "psoas_radius_mm")
@@ -84,6 +85,9 @@ class LevelMorphometry:
     """Everything the generator needs for one lumbar level of one human (mm, degrees).
 
     Attributes:
+        pedicle_length_mm: from the dorsal cortex at the entry (junction of the transverse
+            and superior articular processes) to the posterior wall of the body, along the
+            pedicle axis.
         pedicle_width_mm: outer (cortex included) width of the pedicle isthmus, perpendicular
             to the pedicle axis in the axial plane.
         pedicle_height_mm: outer cranio-caudal height of the isthmus.
@@ -100,6 +104,7 @@ class LevelMorphometry:
     """
 
     level: str
+    pedicle_length_mm: float
     pedicle_width_mm: float
     pedicle_height_mm: float
     transverse_deg: float

@@ -50,10 +50,10 @@ GENERATOR_VERSION = "procedural-1"
 
 AIR_BEHIND_SKIN_MM = 20.0  # air between the grid's posterior face and the skin
 FRONT_OF_VESSELS_MM = 30.0  # tissue kept in front of the great vessels
-NEIGHBOUR_BODY_MM = 4.0  # slab of the neighbouring vertebral bodies kept beyond each disc
 MIN_HALF_WIDTH_MM = 70.0  # lateral half-extent of the grid (more where the pedicle axis needs it)
 ROOT_RADIUS_MM = 2.5  # exiting nerve root (ganglion about 5 mm across)
 PREVERTEBRAL_MM = 2.0  # anterior longitudinal ligament + fat between the body and the vessels
+PEDICLE_CANAL_OVERLAP_MM = 0.75  # see _pedicle_fn
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -82,10 +82,11 @@ class Landmarks:
 
 
 class _Geo:
-    """Derived positions of one level (all mm, W frame)."""
+    """Derived positions of one vertebra (all mm, W frame); its mid-height is at z = z0."""
 
-    def __init__(self, m: LevelMorphometry, human: HumanParams):
+    def __init__(self, m: LevelMorphometry, human: HumanParams, z0: float = 0.0):
         self.m = m
+        self.z0 = z0
         s = human.scale
         self.scale = s
         self.a = m.body_width_mm / 2.0
@@ -100,7 +101,7 @@ class _Geo:
         self.pw = m.pedicle_width_mm
         self.ph = m.pedicle_height_mm
         # pedicles join the upper part of the body: top of the isthmus 2 mm below the endplate
-        self.zp = max(-self.hb + self.ph / 2.0, self.hb - 2.0 * s - self.ph / 2.0)
+        self.zp = z0 + max(-self.hb + self.ph / 2.0, self.hb - 2.0 * s - self.ph / 2.0)
         # Tangent point of the medial pedicle wall on the canal ellipse (x = cw cos t,
         # y = yc + cd sin t): the outline's slope dx/dy = -(cw/cd) tan t equals the wall's -tan(theta).
         t = math.atan(self.cd / self.cw * math.tan(self.theta))
@@ -114,8 +115,10 @@ class _Geo:
             c = np.array([sg * tx, ty, self.zp]) + 0.5 * self.pw * n
             self.isthmus[side], self.u[side], self.n[side] = c, u, n
         cy = self.isthmus["left"][1]
-        # articular pillar: the bony mass behind the isthmus, from the isthmus to the lamina's back
-        self.pillar_len = max(4.0, cy - (self.y_lb - 1.0 * s)) / math.cos(self.theta)
+        # articular pillar: the bony mass behind the isthmus up to the dorsal entry surface; the
+        # axis meets the body's posterior wall (y = 0) at s0 = -cy / cos(theta) past the isthmus
+        s0 = -cy / math.cos(self.theta)
+        self.pillar_len = max(4.0 * s, m.pedicle_length_mm - s0)
         # vessels in front of the body: (x, y, rx, ry) ellipses
         self.vessels = _vessels(m.level, self.a, m.body_depth_mm, s)
         self.vessel_front = max(v[1] + v[3] for v in self.vessels)
@@ -135,6 +138,10 @@ class _Geo:
     def skin(self, x: np.ndarray) -> np.ndarray:
         """y of the skin; the back curves forward laterally (torso radius torso_r)."""
         return self.muscle_back(x) - self.fat + x**2 / (2.0 * self.torso_r)
+
+    def canal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """bool: inside the canal's elliptic outline (dura, cord / cauda equina, epidural space)."""
+        return (x / self.cw) ** 2 + ((y - self.yc) / self.cd) ** 2 <= 1.0
 
 
 def _vessels(level: str, a: float, depth: float, s: float) -> list[tuple[float, float, float, float]]:
@@ -237,7 +244,7 @@ def _jitter(m: LevelMorphometry, human: HumanParams, seed: int) -> LevelMorphome
     the transverse angle plus sd * 10 deg * N(0,1); reproducible per (human, level, seed)."""
     if seed == 0 or human.jitter_sd == 0.0:
         return m
-    key = [seed, int(m.level[1])] + [ord(ch) for ch in human.name]
+    key = [seed, _LEVEL_INDEX[m.level]] + [ord(ch) for ch in human.name]
     rng = np.random.default_rng(key)
     sd = human.jitter_sd
     fields = list(_SCALED) + ["muscle_depth_mm", "fat_mm", "cortex_mm"]
@@ -249,10 +256,29 @@ def _jitter(m: LevelMorphometry, human: HumanParams, seed: int) -> LevelMorphome
     return out
 
 
-def _soft_tissue_2d(geo: _Geo, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Labels of one axial slice (air, free, preserve, vessels / viscera no-go) and the canal.
+# The vertebra above L1 is T12, approximated by L1 at 95 % size with an 8 deg transverse angle;
+# the one below L5 is the sacrum's first segment S1, approximated by L5 (no alae).
+NEIGHBOURS = {"L1": ("T12", "L2"), "L2": ("L1", "L3"), "L3": ("L2", "L4"),
+              "L4": ("L3", "L5"), "L5": ("L4", "S1")}
+_LEVEL_INDEX = {"T12": 0, "L1": 1, "L2": 2, "L3": 3, "L4": 4, "L5": 5, "S1": 6}
 
-    Returns (labels uint8[X, Y], canal bool[X, Y]).
+
+def _level_morph(human: HumanParams, level: str, seed: int) -> LevelMorphometry:
+    """Morphometry of a level or of the neighbours T12 / S1, jittered for the seed."""
+    if level == "T12":
+        m = human.level("L1")
+        m = replace(m, level="T12", transverse_deg=8.0, **{f: 0.95 * getattr(m, f) for f in _SCALED})
+    elif level == "S1":
+        m = replace(human.level("L5"), level="S1")
+    else:
+        m = human.level(level)
+    return _jitter(m, human, seed)
+
+
+def _soft_tissue_2d(geo: _Geo, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Labels of one axial slice: air, free, preserve, vessels and viscera (no-go); no canal.
+
+    Returns (labels uint8[X, Y], no-go bool[X, Y]).
     """
     m, s = geo.m, geo.scale
     x = xs[:, None]
@@ -260,7 +286,11 @@ def _soft_tissue_2d(geo: _Geo, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarr
     lab = np.where(y >= geo.skin(x), FREE, AIR).astype(np.uint8)
     # paraspinal muscles: from the skin-side surface to the transverse-process plane, split
     # at the midline by the supra/interspinous ligaments (free)
-    muscle = (y >= geo.muscle_back(x)) & (y <= geo.y_tp_front) & (np.abs(x) >= 1.5 * s)
+    # (behind the laminae within the ring's width: the ring's inside is canal, bone or fat)
+    ow, od = geo.cw + geo.tl, geo.cd + geo.tl
+    ring_back = geo.yc - od * np.sqrt(np.clip(1.0 - (x / ow) ** 2, 0.0, 1.0))
+    y_front = np.where(np.abs(x) < ow, ring_back, geo.y_tp_front)
+    muscle = (y >= geo.muscle_back(x)) & (y <= y_front) & (np.abs(x) >= 1.5 * s)
     muscle &= np.abs(x) <= geo.x_mc + geo.x_mw
     # psoas beside the body, growing caudally; quadratus lumborum lateral to it (L1-L4)
     rp = m.psoas_radius_mm
@@ -275,51 +305,56 @@ def _soft_tissue_2d(geo: _Geo, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarr
         nogo |= ((x - vx) / rx) ** 2 + ((y - vy) / ry) ** 2 <= 1.0
     # viscera (bowel, peritoneal contents) in front of the vessels, across the midline region
     nogo |= (y >= geo.vessel_front + 3.0 * s) & (np.abs(x) <= geo.a + 20.0 * s)
-    canal = ((x / geo.cw) ** 2 + ((y - geo.yc) / geo.cd) ** 2) <= 1.0
-    lab[nogo | canal] = NOGO
-    return lab, canal
+    lab[nogo] = NOGO
+    return lab, nogo
 
 
-def _body_fns(geo: _Geo):
-    """Implicit tests of our body, the discs and the neighbours' bodies. Returns dict name -> fn."""
-    a, b, hb, m = geo.a, geo.b, geo.hb, geo.m
-    p = 2.5  # superellipse exponent: flatter posterior wall and sides than an ellipse
+_BODY_P = 2.5  # superellipse exponent of the body's section: flatter walls than an ellipse
+_WAIST = 0.06  # the body is 6 % narrower at mid-height than at the endplates (sides and front)
+
+
+def _outline(geo: _Geo, x, y):
+    """Normalised superelliptic radius of the body's section (<= 1 inside), endplate size."""
+    return np.abs(x / geo.a) ** _BODY_P + np.abs((y - geo.b) / geo.b) ** _BODY_P
+
+
+def _body_part(geo: _Geo):
+    """Vertebral body: superelliptic section with a waist, concave endplates. (fn, lo, hi)."""
     conc = 1.2 * geo.scale  # central endplate concavity (mm)
-    waist = 0.06  # the body is 6 % narrower at mid-height than at the endplates
 
-    def r_p(x, y, sx=1.0):
-        return np.abs(x / (a * sx)) ** p + np.abs((y - b) / (b * sx)) ** p
+    def fn(x, y, z):
+        zr = z - geo.z0
+        # the waist narrows the sides and the front; the posterior wall (the canal's front) stays
+        w = 1.0 - _WAIST * (1.0 - (zr / geo.hb) ** 2)
+        wy = np.where(y > geo.b, w, 1.0)
+        inside = np.abs(x / (geo.a * w)) ** _BODY_P + np.abs((y - geo.b) / (geo.b * wy)) ** _BODY_P <= 1.0
+        rr = np.clip(_outline(geo, x, y), 0.0, 1.0)
+        return inside & (np.abs(zr) <= geo.hb - conc * (1.0 - rr))
 
-    def body(x, y, z):
-        w = 1.0 - waist * (1.0 - (z / hb) ** 2)
-        rr = r_p(x, y, 1.0)
-        inside = np.abs(x / (a * w)) ** p + np.abs((y - b) / (b * w)) ** p <= 1.0
-        return inside & (np.abs(z) <= hb - conc * (1.0 - np.clip(rr, 0, 1)))
+    return fn, [-geo.a, 0.0, geo.z0 - geo.hb], [geo.a, 2.0 * geo.b, geo.z0 + geo.hb]
 
-    def disc(x, y, z):
-        rr = r_p(x, y, 1.0)
-        c = conc * (1.0 - np.clip(rr, 0, 1))
-        up = (z > hb - c) & (z < hb + m.disc_above_mm + c)
-        down = (z < -hb + c) & (z > -hb - m.disc_below_mm - c)
-        return (rr <= 1.0) & (up | down)
 
-    def neighbours(x, y, z):
-        rr_up = r_p(x, y, 0.97)
-        rr_dn = r_p(x, y, 1.03)
-        up = (rr_up <= 1.0) & (z >= hb + m.disc_above_mm + conc * (1.0 - np.clip(rr_up, 0, 1)))
-        dn = (rr_dn <= 1.0) & (z <= -hb - m.disc_below_mm - conc * (1.0 - np.clip(rr_dn, 0, 1)))
-        return up | dn
+def _disc_part(geo: _Geo, z_a: float, z_b: float):
+    """Disc between z_a and z_b (the facing endplate planes) within this body's outline; it
+    reaches past the planes into the endplates' concavities, the bone painted later wins."""
+    margin = 1.5 * geo.scale
 
-    return body, disc, neighbours
+    def fn(x, y, z):
+        return (_outline(geo, x, y) <= 1.0) & (z >= z_a - margin) & (z <= z_b + margin)
+
+    return fn, [-geo.a, 0.0, z_a - margin], [geo.a, 2.0 * geo.b, z_b + margin]
 
 
 def _pedicle_fn(geo: _Geo, side: str):
     """Pedicle tube: elliptic section (half-width pw/2 along n, half-height ph/2 along z) on the
     axis through the isthmus, flaring beyond +-2 mm of it (the pedicle is an hourglass)."""
     c, u, n = geo.isthmus[side], geo.u[side], geo.n[side]
-    s0 = -geo.pillar_len  # back end, inside the articular pillar
+    s0 = -0.5 * geo.pillar_len  # back end, inside the articular pillar
     s1 = (geo.b - c[1]) / u[1]  # front end, at the body's mid-depth
-    flare_w, flare_h, neck = 0.30, 0.15, 2.0 * geo.scale
+    flare_w, flare_h, neck = 0.12, 0.10, 4.0 * geo.scale
+    # The medial wall reaches PEDICLE_CANAL_OVERLAP_MM into the canal, which is cut out again:
+    # no voxel gap can open between the canal and the pedicle where they touch.
+    dm = PEDICLE_CANAL_OVERLAP_MM
 
     def fn(x, y, z):
         sa = (x - c[0]) * u[0] + (y - c[1]) * u[1]
@@ -328,26 +363,27 @@ def _pedicle_fn(geo: _Geo, side: str):
         over = np.maximum(np.abs(sa) - neck, 0.0)
         hw = 0.5 * geo.pw + flare_w * over
         hh = 0.5 * geo.ph + flare_h * over
-        return (sa >= s0) & (sa <= s1) & ((w / hw) ** 2 + (v / hh) ** 2 <= 1.0)
+        wm = (w + 0.5 * dm) / (hw + 0.5 * dm)  # lateral edge at +hw, medial edge at -(hw + dm)
+        return (sa >= s0) & (sa <= s1) & (wm**2 + (v / hh) ** 2 <= 1.0)
 
     pts = np.stack([c + s0 * u, c + s1 * u])
     r = np.array([0.5 * geo.pw + flare_w * (max(-s0, s1)) + 1.0] * 2 + [0.5 * geo.ph + flare_h * max(-s0, s1) + 1.0])
     return fn, pts.min(0) - r, pts.max(0) + r
 
 
-def _bone_parts(geo: _Geo, z_lo: float, z_hi: float):
-    """All posterior-element primitives as (fn, lo, hi)."""
-    m, s = geo.m, geo.scale
-    parts = []
+def _vertebra_parts(geo: _Geo):
+    """All bony primitives of one vertebra as (fn, lo, hi)."""
+    m, s, z0 = geo.m, geo.scale, geo.z0
+    parts = [_body_part(geo)]
     eye = np.eye(3)
+    ez = np.array([0.0, 0.0, 1.0])
     for side, sg in (("left", 1.0), ("right", -1.0)):
         parts.append(_pedicle_fn(geo, side))
         c, u, n = geo.isthmus[side], geo.u[side], geo.n[side]
-        ez = np.array([0.0, 0.0, 1.0])
         # articular pillar: ellipsoid behind the isthmus; its back is the dorsal entry surface
-        pc = c - 0.55 * geo.pillar_len * u
+        pc = c - 0.5 * geo.pillar_len * u
         parts.append(_superellipsoid(pc, np.stack([u, n, ez], 1),
-                                     [0.55 * geo.pillar_len + 1.5 * s, 0.5 * geo.pw + 3.0 * s, 0.5 * geo.ph + 1.5 * s]))
+                                     [0.5 * geo.pillar_len, 0.5 * geo.pw + 1.5 * s, 0.5 * geo.ph + 1.5 * s]))
         # transverse process: lateral and slightly posterior (15 deg), tapering elliptic rod
         phi = math.radians(15.0)
         v_tp = np.array([sg * math.cos(phi), -math.sin(phi), 0.0])
@@ -355,42 +391,42 @@ def _bone_parts(geo: _Geo, z_lo: float, z_hi: float):
         tc = pc + half * v_tp
         parts.append(_superellipsoid(tc, np.stack([v_tp, np.cross(ez, v_tp), ez], 1),
                                      [half, 3.0 * s, 5.0 * s], p=2.5))
-        # facets: lumbar facet joints are near-sagittal, 1 mm joint space
-        x_sap = sg * (geo.cw + 6.0 * s)
-        x_iap = sg * (geo.cw - 1.5 * s)
+        # facets: near-sagittal joints. The superior articular process (SAP) stands lateral,
+        # x in [cw + 3, cw + 10] s; the inferior one (IAP) medial, x in [cw - 5, cw + 1] s, so
+        # an IAP and the SAP of the vertebra below leave a 2 mm joint space between them.
+        x_sap = sg * (geo.cw + 6.5 * s)
+        x_iap = sg * (geo.cw - 2.0 * s)
         y_f = pc[1] - 1.0 * s
-        # our superior articular process, rising from the pillar past the disc above
-        z_top = geo.hb + 0.8 * m.disc_above_mm
-        parts.append(_superellipsoid([x_sap, y_f, 0.5 * (geo.zp + z_top)], eye,
-                                     [3.5 * s, 6.0 * s, 0.5 * (z_top - geo.zp) + 1.0], p=3.0))
-        # the upper neighbour's inferior articular process, medial to it
-        z_up0 = geo.hb + 0.2 * m.disc_above_mm
-        parts.append(_superellipsoid([x_iap, geo.yc - geo.cd - 1.0 * s, 0.5 * (z_up0 + z_hi) + 2.0], eye,
-                                     [3.0 * s, 5.0 * s, 0.5 * (z_hi - z_up0) + 2.0], p=3.0))
-        # our inferior articular process, hanging from the lamina past the disc below
-        z_bot = -geo.hb - m.disc_below_mm - 3.0 * s
+        # SAP: rising from the pillar past the disc above
+        z_top = z0 + geo.hb + 0.8 * m.disc_above_mm
+        z_sap0 = geo.zp - 1.0 * s
+        parts.append(_superellipsoid([x_sap, y_f, 0.5 * (z_sap0 + z_top)], eye,
+                                     [3.5 * s, 6.0 * s, 0.5 * (z_top - z_sap0)], p=3.0))
+        # IAP: hanging from the lamina down to the lower endplate plane of the disc below,
+        # 4 mm above the lower vertebra's lamina (which starts 4.5 mm below that plane)
+        z_bot = z0 - geo.hb - m.disc_below_mm - 0.5 * s
         z_i0 = geo.zp - 0.5 * geo.ph
         parts.append(_superellipsoid([x_iap, geo.yc - geo.cd - 1.0 * s, 0.5 * (z_i0 + z_bot)], eye,
                                      [3.0 * s, 5.0 * s, 0.5 * (z_i0 - z_bot)], p=3.0))
-        # the lower neighbour's superior articular process, lateral to it
-        z_lo0 = -geo.hb - 0.2 * m.disc_below_mm
-        parts.append(_superellipsoid([x_sap, y_f, 0.5 * (z_lo0 + z_lo) - 2.0], eye,
-                                     [3.5 * s, 6.0 * s, 0.5 * (z_lo0 - z_lo) + 2.0], p=3.0))
     # laminae: the posterior part of an elliptic ring around the canal
-    zl_top = geo.zp + 0.5 * geo.ph - 1.0 * s
-    zl_bot = -geo.hb - 0.35 * m.disc_below_mm
+    zl_top = geo.zp + 0.5 * geo.ph - 2.5 * s
+    zl_bot = z0 - geo.hb - 0.35 * m.disc_below_mm
     ow, od = geo.cw + geo.tl, geo.cd + geo.tl
     y_cut = geo.yc - 0.35 * geo.cd
+    # below the body the lamina narrows to the inferior articular processes, keeping clear
+    # of the lower vertebra's superior articular processes (facet joint space)
+    x_narrow = geo.cw + 1.0 * s
 
     def lamina(x, y, z):
-        return ((x / ow) ** 2 + ((y - geo.yc) / od) ** 2 <= 1.0) & (y <= y_cut) & (z >= zl_bot) & (z <= zl_top)
+        inside = ((x / ow) ** 2 + ((y - geo.yc) / od) ** 2 <= 1.0) & (y <= y_cut) & (z >= zl_bot) & (z <= zl_top)
+        return inside & ((z >= z0 - geo.hb + 2.0 * s) | (np.abs(x) <= x_narrow))
 
     parts.append((lamina, [-ow, geo.yc - od, zl_bot], [ow, y_cut, zl_top]))
     # spinous process: a rounded plate in the midline
     ls = m.spinous_length_mm + geo.tl
     yc_sp = geo.y_lb + geo.tl - 0.5 * ls
     zc_sp = 0.5 * (zl_top + zl_bot) - 0.1 * m.body_height_mm
-    w_sp = (3.0 if m.level == "L5" else 2.5) * s
+    w_sp = (3.0 if m.level in ("L5", "S1") else 2.5) * s
     parts.append(_superellipsoid([0.0, yc_sp, zc_sp], eye, [w_sp, 0.5 * ls, 0.5 * m.spinous_height_mm], p=4.0))
     return parts
 
@@ -410,9 +446,8 @@ def _roots(geo: _Geo):
     return out
 
 
-def _grid_frame(geo: _Geo, spacing: float):
+def _grid_frame(geo: _Geo, z_lo: float, z_hi: float, spacing: float):
     """Origin and shape of the grid: x symmetric about 0 (x = 0 is a voxel centre)."""
-    m = geo.m
     c = geo.isthmus["left"]
     xx = np.linspace(0.0, 250.0, 1001)
     y_skin_min = float(geo.skin(xx).min())
@@ -421,13 +456,10 @@ def _grid_frame(geo: _Geo, spacing: float):
     nx_half = int(math.ceil(half_x / spacing))
     y_lo = y_skin_min - AIR_BEHIND_SKIN_MM
     y_hi = geo.vessel_front + FRONT_OF_VESSELS_MM
-    z_lo = -geo.hb - m.disc_below_mm - NEIGHBOUR_BODY_MM
-    z_hi = geo.hb + m.disc_above_mm + NEIGHBOUR_BODY_MM
     ny = int(math.ceil((y_hi - y_lo) / spacing)) + 1
     nz = int(math.ceil((z_hi - z_lo) / spacing)) + 1
     origin = np.array([-nx_half * spacing, y_lo, z_lo])
-    shape = (2 * nx_half + 1, ny, nz)
-    return origin, shape, z_lo, z_hi
+    return origin, (2 * nx_half + 1, ny, nz)
 
 
 def _ball(radius_vox: float) -> np.ndarray:
@@ -460,45 +492,56 @@ def make_vertebra(human: HumanParams | str, level: str, spacing: float = 0.5, se
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     spacing = float(spacing)
-    m = _jitter(human.level(level), human, int(seed))
+    seed = int(seed)
+    m = _jitter(human.level(level), human, seed)
     geo = _Geo(m, human)
-    origin, shape, z_lo, z_hi = _grid_frame(geo, spacing)
+    # the neighbours share the discs with this level; the grid ends at their mid-heights
+    name_up, name_dn = NEIGHBOURS[level]
+    m_up = replace(_level_morph(human, name_up, seed), disc_below_mm=m.disc_above_mm)
+    m_dn = replace(_level_morph(human, name_dn, seed), disc_above_mm=m.disc_below_mm)
+    z_up = geo.hb + m.disc_above_mm + 0.5 * m_up.body_height_mm
+    z_dn = -(geo.hb + m.disc_below_mm + 0.5 * m_dn.body_height_mm)
+    geo_up, geo_dn = _Geo(m_up, human, z_up), _Geo(m_dn, human, z_dn)
+    origin, shape = _grid_frame(geo, z_dn, z_up, spacing)
     axes = _Axes(origin, shape, spacing)
+    z_lo, z_hi = origin[2], origin[2] + spacing * (shape[2] - 1)
 
     # 1. soft tissue: one axial map, the same on every slice
-    lab2d, canal2d = _soft_tissue_2d(geo, axes.c[0], axes.c[1])
+    lab2d, nogo2d = _soft_tissue_2d(geo, axes.c[0], axes.c[1])
     labels = np.empty(shape, np.uint8)
     labels[...] = lab2d[:, :, None]
 
-    # 2. discs (preserve), within the body's outline
-    body, disc, neighbours = _body_fns(geo)
-    big = 1e3
-    lo_b = [-geo.a - 1.0, -1.0, z_lo]
-    hi_b = [geo.a + 1.0, 2 * geo.b + 1.0, z_hi]
-    b = axes.box(lo_b, hi_b)
-    if b is not None:
-        sl, (x, y, z) = b
-        d = disc(x, y, z)
-        labels[sl][d & (labels[sl] != NOGO)] = PRESERVE
+    # 2. discs (preserve), within this level's outline; the bone painted next wins
+    disc = np.zeros(shape, bool)
+    for fn, plo, phi in (_disc_part(geo, geo.hb, geo.hb + m.disc_above_mm),
+                         _disc_part(geo, -geo.hb - m.disc_below_mm, -geo.hb)):
+        _paint(disc, axes, plo, phi, fn)
+    labels[disc] = PRESERVE
 
-    # 3. bone: every primitive in its own box, inside one bone box that holds them all
-    parts = [(body, lo_b, hi_b), (neighbours, lo_b, hi_b)] + _bone_parts(geo, z_lo, z_hi)
-    lo = np.min([p[1] for p in parts], axis=0)
-    hi = np.max([p[2] for p in parts], axis=0)
-    bb = axes.box(np.maximum(lo, [-big, -big, z_lo]), np.minimum(hi, [big, big, z_hi]))
-    sl_bone, _ = bb
-    off = np.array([s.start for s in sl_bone], float) * spacing + origin  # world of the box's voxel 0
-    sub_axes = _Axes(off, tuple(s.stop - s.start for s in sl_bone), spacing)
+    # 3. bone of the three vertebrae, every primitive in its own box inside one bone box
+    parts = _vertebra_parts(geo) + _vertebra_parts(geo_up) + _vertebra_parts(geo_dn)
+    lo = np.maximum(np.min([p[1] for p in parts], axis=0), [-np.inf, -np.inf, z_lo])
+    hi = np.minimum(np.max([p[2] for p in parts], axis=0), [np.inf, np.inf, z_hi])
+    sl_bone, _ = axes.box(lo, hi)
+    off = origin + spacing * np.array([sl.start for sl in sl_bone], float)  # world of the box's voxel 0
+    sub_axes = _Axes(off, tuple(sl.stop - sl.start for sl in sl_bone), spacing)
     bone = np.zeros(sub_axes.shape, bool)
     for fn, plo, phi in parts:
         _paint(bone, sub_axes, plo, phi, fn)
 
-    # 4. no-go cut out of bone first (the cortex then lines the canal), then painted last
-    roots = np.zeros(shape, bool)
-    for fn, plo, phi in _roots(geo):
-        _paint(roots, axes, plo, phi, fn)
-    nogo_box = roots[sl_bone] | canal2d[sl_bone[0], sl_bone[1]][:, :, None] | (lab2d[sl_bone[0], sl_bone[1]] == NOGO)[:, :, None]
-    bone &= ~nogo_box
+    # 4. no-go: the canal of each vertebra (up to the mid-planes of its discs), the exiting
+    # roots, the vessels. Cut out of the bone first (so the cortex lines the canal), painted last.
+    nogo = np.zeros(shape, bool)
+    nogo |= nogo2d[:, :, None]
+    x2, y2 = axes.c[0][:, None], axes.c[1][None, :]
+    k_up = int(np.searchsorted(axes.c[2], geo.hb + 0.5 * m.disc_above_mm))
+    k_dn = int(np.searchsorted(axes.c[2], -geo.hb - 0.5 * m.disc_below_mm))
+    for g, k0, k1 in ((geo_dn, 0, k_dn), (geo, k_dn, k_up), (geo_up, k_up, shape[2])):
+        nogo[:, :, k0:k1] |= g.canal(x2, y2)[:, :, None]
+    for g in (geo, geo_up, geo_dn):
+        for fn, plo, phi in _roots(g):
+            _paint(nogo, axes, plo, phi, fn)
+    bone &= ~nogo[sl_bone]
     # cortex = bone within cortex_mm of non-bone: bone minus its erosion by a ball; the
     # radius is at least one voxel so cancellous is always enclosed
     radius = max(1.0, m.cortex_mm / spacing)
@@ -506,8 +549,7 @@ def make_vertebra(human: HumanParams | str, level: str, spacing: float = 0.5, se
     sub = labels[sl_bone]
     sub[bone] = CORTICAL
     sub[inner] = CANCELLOUS
-    labels[canal2d] = NOGO
-    labels[roots] = NOGO
+    labels[nogo] = NOGO
 
     grid = LabelGrid(labels, spacing=spacing, origin=origin)
     lm = Landmarks(
@@ -523,6 +565,7 @@ def make_vertebra(human: HumanParams | str, level: str, spacing: float = 0.5, se
         "human": human.as_dict(),
         "morphometry": m.as_dict(),
         "landmarks": lm.__dict__,
+        "neighbours": {"above": name_up, "below": name_dn, "z_above": z_up, "z_below": z_dn},
         "build_s": time.perf_counter() - t0,
     }
     return VertebraAnatomy(human=human.name, level=level, grid=grid, midline_x=0.0, meta=meta)

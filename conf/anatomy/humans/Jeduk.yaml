@@ -1,0 +1,11 @@
+# Jeduk: adult man (ITIS Jeduk stand-in). SPEC section 13; rules in psp/anatomy/humans.py.
+name: Jeduk         # display name, also the file stem
+sex: male
+age_years: 33       # "about 33 y" in the source
+height_m: 1.74      # vertebral size scales with height
+mass_kg: 70         # "about 70 kg" in the source
+bmi: 23.1           # kg/m^2 ("about 23"), checked against mass_kg / height_m^2 (+-0.5)
+size_factor: 1.0    # individual vertebral size relative to the height/sex prediction
+muscle_factor: 1.45 # muscular build: erector spinae about 50 mm over the L3 lamina, upper end of normal (paper's ideal damage 85.9 mm)
+fat_factor: 1.0     # individual subcutaneous fat relative to the BMI rule
+jitter_sd: 0.03     # per-seed relative jitter of every length (seed 0 = nominal)
