@@ -39,7 +39,8 @@ class SimConfig:
     drill_length: float = 200.0  # L: cylinder length behind the tip, long enough to leave the body
     axial_step: float | None = None  # mm between cylinder slices; None = axial_step_ratio * grid spacing
     axial_step_ratio: float = 0.9  # used when axial_step is None: just finer than the grid
-    disk_density: float = 1.1  # cross-section points per grid spacing (psp.sim.cylinder.disk_size)
+    disk_density: float = 1.25  # cross-section points per grid spacing (psp.sim.cylinder.disk_size)
+    disk_patterns: int = 8  # slice k uses the disk rotated by k * 0.618 turns (k mod this many patterns)
     # --- safety (SPEC 5) ---
     l_max: float = 100.0  # safe distance is clipped to [0, l_max] mm
     tip_exit_fraction: float = 0.0  # tip slice has "left bone" when its bone fraction <= this
@@ -65,7 +66,9 @@ class SimConfig:
     start_height: tuple[float, float] = (5.0, 20.0)  # tip height above the skin along -y, mm
     start_tilt_deg: tuple[float, float] = (0.0, 20.0)  # angle between e_x and straight anterior (+y)
     # --- implementation ---
+    max_scale: float = 1.1  # largest per-axis anatomy scale a reset may use (sizes the slice window)
     chunk: int = 32  # drills per chunk of the cylinder kernel (cache size; no effect on results)
+    compile: bool = False  # torch.compile the cylinder kernel (faster after a one-off compile)
 
     def __post_init__(self) -> None:
         self.reward_weights = tuple(float(w) for w in self.reward_weights)  # type: ignore[assignment]
@@ -116,6 +119,10 @@ class SimConfig:
                 problems.append(f"{name} must be a range [low, high] with low <= high, got {v}")
         if self.start_height[0] < 0:
             problems.append(f"start_height must be >= 0 mm (the start is in air above the skin), got {self.start_height}")
+        if self.disk_patterns < 1:
+            problems.append(f"disk_patterns must be >= 1, got {self.disk_patterns}")
+        if not self.max_scale >= 1.0:
+            problems.append(f"max_scale must be >= 1, got {self.max_scale}")
         if self.chunk < 1:
             problems.append(f"chunk must be >= 1, got {self.chunk}")
         if problems:

@@ -27,13 +27,14 @@ import numpy as np
 import torch
 
 from psp.anatomy.instance import Instance
-from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, PRESERVE
+from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, NOGO, PRESERVE
 from psp.sim import measure
 from psp.sim.config import SimConfig
 from psp.sim.cylinder import disk_pattern, disk_size
-from psp.sim.damage import damage_count, damage_mm, preserve_ordinals
+from psp.sim.damage import damage_mm, preserve_ordinals
 from psp.sim.frames import frame_from_direction
 from psp.sim.grids import GridBank
+from psp.sim.kernel import cylinder_pass
 from psp.sim.motion import (
     BACKWARD,
     FORWARD,
@@ -46,6 +47,8 @@ from psp.sim.motion import (
 from psp.sim.observation import FAR, DrillCells, dorsal_surface, rasterize
 from psp.sim.sampler import InstanceSampler
 from psp.sim.state import SimState, where_state
+
+_GOLDEN_TURN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...: pattern p is the disk turned by p * 0.618 turns
 
 OUTPUT_KEYS: tuple[str, ...] = (
     "reward", "r_bone", "r_dam", "r_enter", "r_recover", "cost", "safe", "safe_distance",
@@ -103,16 +106,17 @@ class Simulator:
         self.h = float(cfg.axial_step) if cfg.axial_step is not None else cfg.axial_step_ratio * s
         self.num_back = int(math.floor(cfg.drill_length / self.h + 1e-9)) + 1  # S: slices 0..S-1 behind the tip
         self.num_ahead = int(math.ceil(cfg.l_max / self.h - 1e-9))  # K: slices -K..-1 ahead
-        # one disk for all drills, dense enough for the widest one (first n points of a Vogel
-        # spiral are a scaled n-point spiral, so a finer pattern is still equal-area)
+        # one disk size for all drills, dense enough for the widest one
         self.num_disk = disk_size(float(d.max()), s, cfg.disk_density)
-        ticks = self.h * torch.arange(-self.num_ahead, self.num_back, dtype=torch.float64)
-        self._ticks = ticks.float()
+        P = cfg.disk_patterns
+        self.num_patterns = P
+        self._k_lo = -P * math.ceil(self.num_ahead / P)  # first slice of the aligned range
+        self._k_hi = P * math.ceil(self.num_back / P)  # one past its last slice
 
         # --- per-grid tables ---
         ordinal, self.num_preserve = preserve_ordinals(grids)
         self._ordinal = torch.from_numpy(ordinal)
-        centers, skin, skin_offset, surf = [], [], [0], []
+        centers, skin, skin_offset, surf, boxes = [], [], [0], [], []
         for g in grids:
             lab = g.labels
             bone = (lab == CORTICAL) | (lab == CANCELLOUS)
@@ -121,6 +125,9 @@ class Simulator:
                 centers.append(g.index_to_world((idx.min(0) + idx.max(0)) / 2.0))
             else:
                 centers.append(g.index_to_world((np.array(g.shape) - 1) / 2.0))
+            # voxels that can change a count or the damage: preserve, bone, no-go
+            rel = np.argwhere((lab == PRESERVE) | bone | (lab == NOGO))
+            boxes.append(np.stack([rel.min(0), rel.max(0)]) if len(rel) else np.zeros((2, 3), np.int64))
             body = lab != AIR
             first = np.where(body.any(axis=1), body.argmax(axis=1), g.shape[1] - 1)  # [X, Z]
             # skin surface: outer face of the first non-air voxel of each column, world y
@@ -128,6 +135,12 @@ class Simulator:
             skin_offset.append(skin_offset[-1] + first.size)
             surf.append(dorsal_surface(g, cfg.surface_stride))
         self._center = torch.tensor(np.stack(centers), dtype=torch.float32)
+        self._box = torch.tensor(np.stack(boxes), dtype=torch.float32)  # [G, 2, 3] voxel index bounds
+        # window: enough aligned slices to cover the longest chord of any relevant box, grown by
+        # the widest drill radius and one voxel on every side, at the largest scale
+        ext = (np.stack(boxes)[:, 1] - np.stack(boxes)[:, 0] + 1) * s + 2 * (d.max() / 2 * cfg.max_scale + 2 * s)
+        chord = float(np.linalg.norm(ext * cfg.max_scale, axis=1).max())
+        self.window = min(self._k_hi - self._k_lo, P * (math.ceil(chord / self.h / P) + 2))
         self._skin = torch.tensor(np.concatenate(skin), dtype=torch.float32)
         self._skin_offset = torch.tensor(skin_offset[:-1], dtype=torch.int64)
         m = max(1, max(len(p) for p in surf))
@@ -135,7 +148,9 @@ class Simulator:
         for gi, p in enumerate(surf):
             pts[gi, : len(p)] = p
         self._surface = torch.from_numpy(pts)
-        self._surface_count = torch.tensor([len(p) for p in surf], dtype=torch.int64)
+        if self.sampler.scale_range is not None and self.sampler.scale_range[1] > cfg.max_scale:
+            raise ValueError(f"sampler scale_range {self.sampler.scale_range} exceeds max_scale={cfg.max_scale}; "
+                             "raise SimConfig.max_scale")
 
         # --- per-instance tables ---
         self._grid_of = torch.tensor(grid_of, dtype=torch.int64)
@@ -149,15 +164,22 @@ class Simulator:
         self._scale_tab = torch.tensor(cfg.motion_scale, dtype=torch.float32)
         self._noise_tab = torch.tensor(cfg.motion_noise, dtype=torch.float32)
         self._region_of_label = torch.tensor(LABEL_TO_REGION, dtype=torch.int64)
-        self._disk = disk_pattern(self.num_disk)
+        base = disk_pattern(self.num_disk, dtype=torch.float64)
+        pats = []
+        for p in range(P):
+            a = 2.0 * math.pi * p * _GOLDEN_TURN
+            rot2 = torch.tensor([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]], dtype=torch.float64)
+            pats.append(base @ rot2)
+        self._disks = torch.stack(pats).float()  # [P, C, 2]
         self._weights = torch.tensor(cfg.reward_weights, dtype=torch.float32)
         self.cells = DrillCells(cfg.obs_shape, cfg.obs_cell, cfg.obs_center, cfg.drill_length) if cfg.observation else None
+        self._pass = torch.compile(cylinder_pass, dynamic=False) if cfg.compile else cylinder_pass
         self.to(self.device)
 
     # ------------------------------------------------------------------ plumbing
-    _TENSORS = ("_ticks", "_ordinal", "_center", "_skin", "_skin_offset", "_surface", "_surface_count",
+    _TENSORS = ("_ordinal", "_center", "_box", "_skin", "_skin_offset", "_surface",
                 "_grid_of", "_diameter", "_entry", "_midline", "_side", "_actions", "_scale_tab",
-                "_noise_tab", "_region_of_label", "_disk", "_weights")
+                "_noise_tab", "_region_of_label", "_disks", "_weights")
 
     def to(self, device: torch.device | str) -> Simulator:
         """Move every table (grids included) to ``device``; states move with ``SimState.to``."""
@@ -179,7 +201,7 @@ class Simulator:
 
     def state_bytes_per_drill(self) -> int:
         """Bytes of state per drill (damage record and surface points included)."""
-        return (3 + 9 + 1 + 3 + 5) * 4 + 4 * 8 + (self.num_preserve + 1) + self._surface.shape[1] * 12
+        return (3 + 9 + 1 + 3 + 5) * 4 + 5 * 8 + (self.num_preserve + 1) + self._surface.shape[1] * 12
 
     # ------------------------------------------------------------------ geometry
     def _voxel_map(self, grid: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -197,81 +219,91 @@ class Simulator:
         """uint8[N]: label of the voxel containing world point x[n] (AIR outside)."""
         return self.bank.lookup_voxel(grid, (b + a * x)[:, None, :])[:, 0]
 
+    def _window_start(self, tip_v: torch.Tensor, fx: torch.Tensor, radius: torch.Tensor, a: torch.Tensor,
+                      grid: torch.Tensor) -> torch.Tensor:
+        """int64[N]: first slice of each drill's window (a multiple of P).
+
+        The axis point of slice k is tip_v - k h fx (voxels). Its disk can touch the relevant
+        box only while the axis point is inside the box grown by r (in voxels) + 1 per axis:
+        slab-clip the line against that box for the tick range tau = k h, then align.
+        """
+        box = self._box[grid]
+        pad = radius[:, None] * a + 1.0  # [n, 3] voxels
+        lo = box[:, 0] - pad - 0.5  # tip_v carries +0.5
+        hi = box[:, 1] + pad + 0.5
+        # tip_v - tau fx in [lo, hi]  <=>  tau in [(tip_v - hi) / fx, (tip_v - lo) / fx] (fx > 0)
+        safe_fx = torch.where(fx.abs() < 1e-9, torch.full_like(fx, 1e-9), fx)
+        t1 = (tip_v - hi) / safe_fx
+        t2 = (tip_v - lo) / safe_fx
+        tmin = torch.minimum(t1, t2)
+        tmax = torch.maximum(t1, t2)
+        # an axis the line is parallel to: all tau when inside the slab, none when outside
+        par = fx.abs() < 1e-9
+        inside = (tip_v >= lo) & (tip_v <= hi)
+        big = torch.full_like(tmin, 1e9)
+        tmin = torch.where(par, torch.where(inside, -big, big), tmin)
+        tmax = torch.where(par, torch.where(inside, big, -big), tmax)
+        enter = tmin.max(dim=1).values
+        k_enter = torch.floor(enter / self.h).clamp(self._k_lo, self._k_hi).to(torch.int64)
+        P = self.num_patterns
+        k0 = torch.div(k_enter, P, rounding_mode="floor") * P
+        return k0.clamp(self._k_lo, self._k_hi - self.window)
+
     def _cylinder(self, tip: torch.Tensor, rot: torch.Tensor, radius: torch.Tensor, grid: torch.Tensor,
-                  scale: torch.Tensor, record: torch.Tensor | None) -> dict[str, torch.Tensor]:
+                  scale: torch.Tensor, record: torch.Tensor | None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Sample the extended cylinder (slices -K..S-1) of every drill.
 
-        Returns per-slice counts int32[N, K+S] ("nogo", "bone", "cancellous") and, when
-        ``record`` is given, marks there the preserve voxels cut by the drill (slices 0..S-1)
-        whose centre lies inside it (in place).
+        Returns (counts, new_damage): per-slice counts int32[N, K+S] ("nogo", "bone",
+        "cancellous") and int64[N] preserve voxels newly marked in ``record`` (0 if None).
         """
-        n = tip.shape[0]
-        out = {k: torch.empty(n, self._ticks.shape[0], dtype=torch.int32, device=tip.device)
-               for k in ("nogo", "bone", "cancellous")}
+        n, dev = tip.shape[0], tip.device
+        a, b = self._voxel_map(grid, scale)
+        tip_v = b + a * tip + 0.5
+        fx, fy, fz = rot[..., 0] * a, rot[..., 1] * a, rot[..., 2] * a
+        # voxel offset -> B (mm): q = R^T diag(1 / a) dv
+        to_b = rot.transpose(1, 2) / a[:, None, :]
+        k0 = self._window_start(tip_v, fx, radius, a, grid)
+        shape = self.bank.shape[grid]
+        offset = self.bank.offset[grid]
+        W = self.window
+        counts = {name: torch.empty(n, W, dtype=torch.int32, device=dev) for name in ("nogo", "bone", "cancellous")}
+        new_damage = torch.zeros(n, dtype=torch.int64, device=dev)
+        dummy = torch.zeros(1, dtype=torch.uint8, device=dev)
+        rec_flat = record.view(-1) if record is not None else dummy
+        fn = self._pass
         ch = self.config.chunk
         for i in range(0, n, ch):
             sl = slice(i, min(n, i + ch))
-            res = self._cylinder_chunk(tip[sl], rot[sl], radius[sl], grid[sl], scale[sl],
-                                       None if record is None else record[sl])
-            for k, v in res.items():
-                out[k][sl] = v
-        return out
+            rows = torch.arange(sl.start, sl.stop, device=dev)
+            nogo, bone, can, nd = fn(self.bank.flat, self._ordinal, rec_flat, rows, tip_v[sl], fx[sl], fy[sl],
+                                     fz[sl], to_b[sl], radius[sl], k0[sl], shape[sl], offset[sl], self._disks,
+                                     self.h, W, self.config.drill_length, self.num_preserve, record is not None)
+            counts["nogo"][sl], counts["bone"][sl], counts["cancellous"][sl] = nogo, bone, can
+            new_damage[sl] = nd
+        # window -> full slice range -K..S-1
+        K, S = self.num_ahead, self.num_back
+        J = self._k_hi - self._k_lo
+        col = (k0 - self._k_lo)[:, None] + torch.arange(W, device=dev)[None, :]
+        full = {}
+        for name, v in counts.items():
+            f = torch.zeros(n, J, dtype=torch.int32, device=dev).scatter_(1, col, v)
+            full[name] = f[:, -self._k_lo - K: -self._k_lo + S]
+        return full, new_damage
 
-    def _cylinder_chunk(self, tip, rot, radius, grid, scale, record):
-        a, b = self._voxel_map(grid, scale)
-        ex, ey, ez = rot[..., 0] * a, rot[..., 1] * a, rot[..., 2] * a  # frame in voxel units per mm
-        tip_v = b + a * tip  # [n, 3]
-        # sample = tip - t e_x + r (u e_y + v e_z); +0.5 so floor() rounds to the nearest voxel
-        ax = tip_v[:, None, :] - self._ticks[None, :, None] * ex[:, None, :] + 0.5  # [n, J, 3]
-        du = radius[:, None, None] * self._disk[None, :, 0:1]
-        dv = radius[:, None, None] * self._disk[None, :, 1:2]
-        cr = du * ey[:, None, :] + dv * ez[:, None, :]  # [n, C, 3]
-        shape = self.bank.shape[grid]  # [n, 3]
-        f = [torch.floor(ax[:, :, None, k] + cr[:, None, :, k]) for k in range(3)]  # [n, J, C] each
-        inside = None
-        for k in range(3):
-            lim = shape[:, k].to(f[k].dtype)[:, None, None]
-            ok = (f[k] >= 0) & (f[k] < lim)
-            inside = ok if inside is None else inside & ok
-        ix, iy, iz = (fk.to(torch.int64) for fk in f)
-        lin = (ix * shape[:, 1, None, None] + iy) * shape[:, 2, None, None] + iz + self.bank.offset[grid][:, None, None]
-        lin = torch.where(inside, lin, torch.zeros_like(lin))
-        lab = torch.where(inside, self.bank.flat[lin], torch.zeros((), dtype=torch.uint8, device=tip.device))
-        counts = measure.slice_counts(lab)
-        if record is not None:
-            k0 = self.num_ahead  # slices k0.. are the drill itself (ticks >= 0)
-            labd, lind, insd = lab[:, k0:], lin[:, k0:], inside[:, k0:]
-            pres = (labd == PRESERVE) & insd
-            # voxel centre (voxel coords) minus tip, mapped back to mm; test it against the cylinder
-            cx = (f[0][:, k0:] - tip_v[:, 0, None, None]) / a[:, 0, None, None]
-            cy = (f[1][:, k0:] - tip_v[:, 1, None, None]) / a[:, 1, None, None]
-            cz = (f[2][:, k0:] - tip_v[:, 2, None, None]) / a[:, 2, None, None]
-            e = rot[..., 0]
-            t = -(cx * e[:, 0, None, None] + cy * e[:, 1, None, None] + cz * e[:, 2, None, None])
-            rad2 = cx * cx + cy * cy + cz * cz - t * t
-            inside_c = (t >= 0) & (t <= self.config.drill_length) & (rad2 <= (radius * radius)[:, None, None])
-            cand = pres & inside_c
-            ordv = self._ordinal[lind].to(torch.int64)
-            p1 = self.num_preserve + 1
-            rows = torch.arange(record.shape[0], device=tip.device)[:, None, None] * p1
-            idx = rows + torch.where(cand, ordv, torch.full_like(ordv, self.num_preserve))
-            record.view(-1).index_put_((idx.flatten(),), torch.ones((), dtype=torch.uint8, device=tip.device))
-        return counts
-
-    def _measure(self, state_tip, state_rot, diameter, grid, scale, record, instance):
-        """Everything read off one pose: safety, penetration, damage count, l_safe, tip label."""
+    def _measure(self, tip, rot, diameter, grid, scale, record):
+        """Everything read off one pose: safe bool[N], penetration float[N] (mm), l_safe float[N]
+        (mm), tip label uint8[N], preserve voxels newly damaged int64[N]."""
         radius = 0.5 * diameter
-        cnt = self._cylinder(state_tip, state_rot, radius, grid, scale, record)
-        k0, S, C = self.num_ahead, self.num_back, self.num_disk
+        cnt, new_damage = self._cylinder(tip, rot, radius, grid, scale, record)
+        K, S, C = self.num_ahead, self.num_back, self.num_disk
         nogo, bone, can = cnt["nogo"], cnt["bone"], cnt["cancellous"]
         tef = self.config.tip_exit_fraction
-        safe = measure.is_safe_counts(nogo[:, k0:], bone[:, k0:], C, tef)
-        penetration = measure.cancellous_length_counts(can[:, k0:], C, self.h)
-        l_safe = measure.safe_distance_counts(nogo, bone, C, k0, S, self.h, self.config.l_max, tef)
+        safe = measure.is_safe_counts(nogo[:, K:], bone[:, K:], C, tef)
+        penetration = measure.cancellous_length_counts(can[:, K:], C, self.h)
+        l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef)
         a, b = self._voxel_map(grid, scale)
-        tip_label = self._label_at(grid, a, b, state_tip)
-        dmg = damage_count(record) if record is not None else None
-        return safe, penetration, l_safe, tip_label, dmg
+        tip_label = self._label_at(grid, a, b, tip)
+        return safe, penetration, l_safe, tip_label, new_damage
 
     def _voxel_volume(self, scale: torch.Tensor) -> torch.Tensor:
         return self.spacing**3 * scale.prod(dim=-1)
@@ -283,7 +315,8 @@ class Simulator:
 
     # ------------------------------------------------------------------ episodes
     def initial_state(self, n: int, generator: torch.Generator | None = None,
-                      instance: torch.Tensor | None = None, scale: torch.Tensor | None = None
+                      instance: torch.Tensor | None = None, scale: torch.Tensor | None = None,
+                      tip: torch.Tensor | None = None, rot: torch.Tensor | None = None
                       ) -> tuple[SimState, dict[str, torch.Tensor]]:
         """A fresh batch of n drills, all reset. Returns (state, outputs) like ``reset``."""
         dev = self.device
@@ -293,14 +326,15 @@ class Simulator:
             tip=torch.zeros(n, 3, device=dev), rot=torch.eye(3, device=dev).expand(n, 3, 3).clone(),
             diameter=torch.ones(n, device=dev), instance=zi.clone(), grid=zi.clone(),
             scale=torch.ones(n, 3, device=dev), step=zi.clone(), region=zi.clone(), penetration=z.clone(),
-            damage=z.clone(), cost=z.clone(), bone_sum=z.clone(),
+            damage=z.clone(), damage_voxels=zi.clone(), cost=z.clone(), bone_sum=z.clone(),
             record=torch.zeros(n, self.num_preserve + 1, dtype=torch.uint8, device=dev),
             surface=torch.full((n, self._surface.shape[1], 3), FAR, device=dev),
         )
-        return self.reset(state, torch.ones(n, dtype=torch.bool, device=dev), generator, instance, scale)
+        return self.reset(state, torch.ones(n, dtype=torch.bool, device=dev), generator, instance, scale, tip, rot)
 
     def reset(self, state: SimState, mask: torch.Tensor, generator: torch.Generator | None = None,
-              instance: torch.Tensor | None = None, scale: torch.Tensor | None = None
+              instance: torch.Tensor | None = None, scale: torch.Tensor | None = None,
+              tip: torch.Tensor | None = None, rot: torch.Tensor | None = None
               ) -> tuple[SimState, dict[str, torch.Tensor]]:
         """Start new episodes for the drills where ``mask`` (bool[N]) is True.
 
@@ -309,6 +343,8 @@ class Simulator:
         above the target pedicle, the episode's surface noise. The start pose: tip at the GS
         entry's (x, z) + U[start_offset] each, ``start_height`` above the skin of that column
         along -y; e_x tilted from +y by U[start_tilt_deg] toward a uniform azimuth.
+        ``tip`` float[N, 3] / ``rot`` float[N, 3, 3] replace the drawn start pose (tests,
+        scripted evaluation from a given pose); the random draws are made all the same.
         Returns (state, outputs) with the step outputs of the start pose (reward terms 0).
         """
         n, dev, cfg = state.batch_size, self.device, self.config
@@ -330,12 +366,16 @@ class Simulator:
         y_skin = self._skin_y(grid, sc, x0, z0)
         hlo, hhi = cfg.start_height
         y0 = y_skin - (hlo + (hhi - hlo) * u[:, 2])
-        tip = torch.stack([x0, y0, z0], dim=-1)
+        tip_new = torch.stack([x0, y0, z0], dim=-1)
         tlo, thi = (math.radians(v) for v in cfg.start_tilt_deg)
         theta = tlo + (thi - tlo) * u[:, 3]
         phi = 2.0 * math.pi * u[:, 4]
         ex = torch.stack([torch.sin(theta) * torch.cos(phi), torch.cos(theta), torch.sin(theta) * torch.sin(phi)], -1)
-        rot = frame_from_direction(ex)
+        rot_new = frame_from_direction(ex)
+        if tip is not None:
+            tip_new = tip.to(dev, torch.float32).reshape(n, 3)
+        if rot is not None:
+            rot_new = rot.to(dev, torch.float32).reshape(n, 3, 3)
         # surface points of this episode: scaled, per-point noise, one rigid offset
         pts = self._surface[grid]  # [n, M, 3]
         valid = pts[..., 0:1] < FAR / 2
@@ -350,15 +390,17 @@ class Simulator:
         record = state.record
         record.masked_fill_(mask[:, None], 0)
         z = torch.zeros(n, device=dev)
-        fresh = SimState(tip=tip, rot=rot, diameter=diameter, instance=inst, grid=grid, scale=sc,
-                         step=torch.zeros(n, dtype=torch.int64, device=dev), region=state.region,
-                         penetration=z, damage=z, cost=z, bone_sum=z, record=record, surface=surface)
-        new = where_state(mask, fresh, state)
+        zi = torch.zeros(n, dtype=torch.int64, device=dev)
+        fresh = SimState(tip=tip_new, rot=rot_new, diameter=diameter, instance=inst, grid=grid, scale=sc,
+                         step=zi, region=state.region, penetration=z, damage=z, damage_voxels=zi, cost=z,
+                         bone_sum=z, record=record, surface=surface)
+        new = where_state(mask, fresh, state)  # keeps ``record`` itself (cleared in place above)
         # the start pose's own measurements: b_0, m_0 (V_dam_0 = V_drill_0 ∩ V_pres), c_0
-        # (drills not being reset re-mark their current cylinder: idempotent)
-        safe, pen, l_safe, tip_label, dmg = self._measure(new.tip, new.rot, new.diameter, new.grid, new.scale,
-                                                          record, new.instance)
-        dam = damage_mm(dmg, self._voxel_volume(new.scale), new.diameter)
+        # (drills not being reset re-visit their current cylinder: no new voxels)
+        safe, pen, l_safe, tip_label, new_vox = self._measure(new.tip, new.rot, new.diameter, new.grid, new.scale,
+                                                              record)
+        new.damage_voxels = new.damage_voxels + new_vox
+        dam = damage_mm(new.damage_voxels, self._voxel_volume(new.scale), new.diameter)
         cost = (~safe).float()
         region = self._region_of_label[tip_label.long()]
         new.penetration = torch.where(mask, pen, state.penetration)
@@ -408,9 +450,10 @@ class Simulator:
             unit_noise = draw_unit_noise(n, generator, device=dev)
         delta = motion_delta(action, state.region, unit_noise, self._scale_tab, self._noise_tab, self._actions)
         tip, rot = apply_motion(state.tip, state.rot, delta)
-        safe, pen, l_safe, tip_label, dmg = self._measure(tip, rot, state.diameter, state.grid, state.scale,
-                                                          state.record, state.instance)
-        dam = damage_mm(dmg, self._voxel_volume(state.scale), state.diameter)
+        safe, pen, l_safe, tip_label, new_vox = self._measure(tip, rot, state.diameter, state.grid, state.scale,
+                                                              state.record)
+        dam_vox = state.damage_voxels + new_vox  # |V_dam_t| = |V_dam_(t-1)| + new voxels
+        dam = damage_mm(dam_vox, self._voxel_volume(state.scale), state.diameter)
         cost = (~safe).float()
         side = self._on_target_side(tip, state.instance, state.grid, state.scale)
         # r_bone = (b_t - b_(t-1)) while the tip is on the target side
@@ -421,7 +464,8 @@ class Simulator:
         r_recover = cost * ((action == BACKWARD).float() - (action == FORWARD).float())
         new = SimState(tip=tip, rot=rot, diameter=state.diameter, instance=state.instance, grid=state.grid,
                        scale=state.scale, step=state.step + 1, region=self._region_of_label[tip_label.long()],
-                       penetration=pen, damage=dam, cost=cost, bone_sum=bone_sum, record=state.record,
+                       penetration=pen, damage=dam, damage_voxels=dam_vox, cost=cost, bone_sum=bone_sum,
+                       record=state.record,
                        surface=state.surface)
         out = self._outputs(new, r_bone, r_dam, r_enter, r_recover, None, cost, safe, l_safe, tip_label)
         return new, out

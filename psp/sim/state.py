@@ -28,6 +28,7 @@ class SimState:
         region: int64[N] region of the tip (0 air, 1 soft, 2 cortical, 3 cancellous).
         penetration: float[N] b_t, cancellous length under the drill, mm.
         damage: float[N] m_t, damaged preserve volume (union over the episode) / (pi d^2 / 4), mm.
+        damage_voxels: int64[N] |V_dam| in voxels (the number of 1 entries of ``record``).
         cost: float[N] c_t = 1 - safe_t.
         bone_sum: float[N] sum of r_bone paid so far in the episode (for r_enter).
         record: uint8[N, P + 1] damage record: record[n, k] = 1 when preserve voxel k (ordinal
@@ -46,6 +47,7 @@ class SimState:
     region: torch.Tensor
     penetration: torch.Tensor
     damage: torch.Tensor
+    damage_voxels: torch.Tensor
     cost: torch.Tensor
     bone_sum: torch.Tensor
     record: torch.Tensor
@@ -76,10 +78,16 @@ class SimState:
 
 
 def where_state(mask: torch.Tensor, new: SimState, old: SimState) -> SimState:
-    """Per-drill select: new where mask[n] else old (bool[N]); no host synchronisation."""
+    """Per-drill select: new where mask[n] else old (bool[N]); no host synchronisation.
+
+    A field that is the same tensor in both (the damage record) is passed through, not copied.
+    """
     out = {}
     for f in fields(old):
         a, b = getattr(new, f.name), getattr(old, f.name)
+        if a is b:
+            out[f.name] = a
+            continue
         m = mask.view(-1, *([1] * (a.dim() - 1)))
         out[f.name] = torch.where(m, a, b)
     return SimState(**out)
