@@ -4,6 +4,11 @@
 world frame W (+x patient's left, +y anterior, +z cranial, mm). The vertebra is placed with
 its mid-sagittal plane at x = 0, the posterior wall of its body at y = 0 and its mid-height
 at z = 0; the patient lies prone and the drill starts in the air behind the back (-y).
+The grid reaches from the mid-height of the vertebra below to that of the vertebra above
+(both built with the same primitives, T12 and S1 approximated from L1 and L5), so a drill
+tilted cranially or caudally still meets the soft tissue and the neighbours' bone it would
+meet in a patient; laterally it reaches at least 70 mm and as far as the pedicle axis, continued
+backward, needs to reach the air; behind the skin 20 mm of air, in front of the vessels 30 mm.
 
 Construction (every primitive is an implicit inequality evaluated only inside its own
 bounding box, so a 0.5 mm grid costs a few hundred ms):
@@ -12,14 +17,16 @@ bounding box, so a 0.5 mm grid costs a few hundred ms):
   muscles (erector spinae / multifidus, preserve) between the skin side and the plane of the
   transverse processes, psoas and quadratus lumborum (preserve), the aorta / vena cava or
   iliac vessels and the viscera in front of them (no-go).
-- discs above and below (preserve) and the neighbouring bodies' endplates.
-- bone = union of the body (superelliptic section, waist, concave endplates), two pedicle
-  tubes (elliptic section of the level's width and height, tilted by the transverse angle,
-  flaring towards both ends), the articular pillars where the drill enters, laminae,
-  spinous process, transverse processes, superior and inferior articular processes and the
-  neighbours' articular processes that meet them.
-- no-go is cut out of everything: the canal (dura, cord / cauda equina and epidural space,
-  every z) and the two exiting nerve roots under each pedicle.
+- the discs above and below (preserve), within the body's outline.
+- bone (for each of the three vertebrae) = union of the body (superelliptic section, waist,
+  concave endplates), two pedicle tubes (elliptic section of the level's width and height,
+  tilted by the transverse angle, flaring gently beyond the isthmus), the articular pillars
+  whose dorsal surface is where the drill enters, laminae, spinous process, transverse
+  processes, superior and inferior articular processes (2 mm facet joint spaces keep the
+  vertebrae separate bone components).
+- no-go is cut out of everything: the canal (dura, cord / cauda equina and epidural space;
+  each vertebra's outline up to the mid-planes of its discs) and the exiting nerve roots
+  under each pedicle.
 - cortex = bone voxels within ``cortex_mm`` of non-bone (a binary erosion with a ball), the
   rest of the bone is cancellous; outside the grid counts as non-bone, so every cancellous
   voxel has bone as its 6 neighbours.
@@ -46,7 +53,7 @@ from psp.anatomy.instance import LEVELS, VertebraAnatomy
 from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, FREE, NOGO, PRESERVE
 
 # Bump whenever the geometry changes: the cache keys on it.
-GENERATOR_VERSION = "procedural-1"
+GENERATOR_VERSION = "procedural-2"
 
 AIR_BEHIND_SKIN_MM = 20.0  # air between the grid's posterior face and the skin
 FRONT_OF_VESSELS_MM = 30.0  # tissue kept in front of the great vessels
@@ -351,7 +358,7 @@ def _pedicle_fn(geo: _Geo, side: str):
     c, u, n = geo.isthmus[side], geo.u[side], geo.n[side]
     s0 = -0.5 * geo.pillar_len  # back end, inside the articular pillar
     s1 = (geo.b - c[1]) / u[1]  # front end, at the body's mid-depth
-    flare_w, flare_h, neck = 0.12, 0.10, 4.0 * geo.scale
+    flare_w, flare_h, neck = 0.06, 0.10, 4.0 * geo.scale
     # The medial wall reaches PEDICLE_CANAL_OVERLAP_MM into the canal, which is cut out again:
     # no voxel gap can open between the canal and the pedicle where they touch.
     dm = PEDICLE_CANAL_OVERLAP_MM

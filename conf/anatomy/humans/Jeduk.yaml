@@ -6,6 +6,6 @@ height_m: 1.74      # vertebral size scales with height
 mass_kg: 70         # "about 70 kg" in the source
 bmi: 23.1           # kg/m^2 ("about 23"), checked against mass_kg / height_m^2 (+-0.5)
 size_factor: 1.0    # individual vertebral size relative to the height/sex prediction
-muscle_factor: 1.45 # muscular build: erector spinae about 50 mm over the L3 lamina, upper end of normal (paper's ideal damage 85.9 mm)
+muscle_factor: 1.5  # muscular build: erector spinae 49 mm over the L3 lamina, 57 mm over L5: the upper end of normal (see docs/anatomy.md: the paper's 85.9 mm damage needs more)
 fat_factor: 1.0     # individual subcutaneous fat relative to the BMI rule
 jitter_sd: 0.03     # per-seed relative jitter of every length (seed 0 = nominal)
