@@ -717,8 +717,8 @@ def _build_level(lv: str, bones: dict[str, _Bone], cls_vol: _Vol, body_vol: _Vol
     else:
         lo[1] = b.w_lo[1] - 100.0
         meta["notes"].append("no skin found behind the vertebra; grid starts 100 mm behind it")
-    origin = np.floor(lo / spacing) * spacing  # on a global lattice: grids of one image align
-    shape = tuple(int(v) for v in np.ceil((hi - origin) / spacing).astype(int) + 1)
+    origin = np.floor(np.round(lo / spacing, 6)) * spacing  # on a global lattice: grids of one image align
+    shape = tuple(int(v) for v in np.ceil(np.round((hi - origin) / spacing, 6)).astype(int) + 1)
 
     cls = resample(cls_vol, origin, spacing, shape, order=0)
     body = resample(body_vol, origin, spacing, shape, order=1, dtype=np.float32) >= 0.5
