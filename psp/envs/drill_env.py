@@ -1,0 +1,308 @@
+"""TorchRL environment over the batched simulator (``psp.sim.Simulator``): a thin adapter.
+
+    env = DrillEnv(instances, num_envs=64, device="cpu", seed=0, horizon=200)
+    td = env.reset()                       # TensorDict [64]
+    td = env.rand_step(td)                 # or env.rollout(200, policy)
+
+No physics lives here: ``_reset`` and ``_step`` call ``Simulator.reset`` / ``Simulator.step``
+and copy the outputs into a TensorDict with the leading batch dim [N]. Every spec is declared
+once in ``_make_specs``. Keys (N = num_envs; all per-env scalars carry a trailing 1, like
+"reward"):
+
+    observation      uint8[N, X, Y, Z] in {0, 1, 2}  (0 empty, 1 drill, 2 surface point; absent
+                     when SimConfig.observation is False)
+    action           int64[N] in 0..10                (psp.sim.motion: 0 forward ... 10 no move)
+    reward           float[N, 1]                      r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover
+    cost             float[N, 1] in {0, 1}            c_t = 1 - safe_t  (an observation key, see below)
+    done, terminated, truncated   bool[N, 1]          terminated is always False (an unsafe state does
+                                                      not end the episode); truncated = step >= horizon
+    safe_distance    float[N, 1] mm in [0, l_max]     l_safe of the current pose (the safety ensemble's target)
+    penetration_mm   float[N, 1]                      b_t
+    damage_mm        float[N, 1]                      m_t
+    tip_region       int64[N, 1] in 0..3              air, soft, cortical, cancellous (the motion row)
+    instance         int64[N, 1]                      index into env.instances
+    r_bone, r_dam, r_enter, r_recover  float[N, 1]    the reward's terms, unweighted (logging)
+    privileged/      (when privileged=True) the true state, for scripted policies and analysis:
+        tip float[N, 3], rot float[N, 3, 3] (columns e_x, e_y, e_z), gs_entry, gs_exit,
+        gs_direction float[N, 3]: world frame of the episode's (scaled) anatomy, mm.
+
+Everything except reward and done flags lives in the observation spec, so after a step TorchRL's
+``step_mdp`` carries it to the root: the root's "safe_distance", "tip_region" and "cost"
+always describe the state whose "observation" sits beside them (what the safety filter and
+the safety loss read). A learning agent must read only "observation"; "privileged" is the
+simulator's ground truth.
+
+Resets: ``tensordict["_reset"]`` bool[N, 1] resets only the masked envs (``Simulator.reset``
+muxes with ``torch.where``). ``env.reset(tip=..., rot=..., instance=..., scale=...)`` starts
+every env from a given pose / instance / scale (float[N, 3], float[N, 3, 3], int64[N],
+float[N, 3]) instead of the drawn ones (evaluation from fixed poses, tests).
+
+Randomness: one ``torch.Generator`` on ``device``, created in ``__init__`` from ``seed`` and
+re-seeded by ``set_seed``; the same seed and the same actions give the same rollout.
+
+Validation (``validate=True``, the default): the action's dtype, shape and range are checked in
+``_step`` (one reduction and one host sync per step); the ``_reset`` mask's dtype and shape
+always, and reset poses always (finite, orthonormal). ``validate=False`` removes the per-step
+sync for speed once a policy is known to be correct.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from psp.anatomy.instance import Instance
+from psp.sim import InstanceSampler, SimConfig, SimState, Simulator
+from psp.sim.motion import NUM_ACTIONS, REGION_NAMES
+
+PRIVILEGED_KEY = "privileged"
+PRIVILEGED_KEYS: tuple[str, ...] = ("tip", "rot", "gs_entry", "gs_exit", "gs_direction")
+#: float[N, 1] per-step values copied from the simulator's outputs (same names)
+FLOAT_INFO_KEYS: tuple[str, ...] = (
+    "cost", "safe_distance", "penetration_mm", "damage_mm", "r_bone", "r_dam", "r_enter", "r_recover",
+)
+#: every per-step key besides "observation", "reward" and the done flags
+INFO_KEYS: tuple[str, ...] = (*FLOAT_INFO_KEYS, "tip_region", "instance")
+
+SamplerArg = InstanceSampler | Callable[[Sequence[Instance]], InstanceSampler] | None
+
+
+class DrillEnv(EnvBase):
+    """Batched pedicle-drilling env: N independent drills, one ``Simulator`` step per ``env.step``.
+
+    Args:
+        instances: the (human, level, side) instances the sampler draws from (>= 1).
+        config: ``SimConfig`` (or None for the defaults); ``sim_overrides`` are applied on top.
+        num_envs: N, the batch size.
+        sampler: which instance (and per-axis scale) each reset draws: an ``InstanceSampler``, a
+            callable ``instances -> InstanceSampler`` (e.g. a Hydra ``_partial_`` of
+            ``InstanceSampler.from_instances``), or None (uniform, no scaling).
+        device: where the simulator's tables, the state and the outputs live.
+        seed: seed of the env's generator (every random draw: instances, start poses, surface
+            noise, motion noise).
+        validate: check actions at every step (one host sync); see the module docstring.
+        privileged: add the "privileged" key group (true pose and gold standard).
+        **sim_overrides: ``SimConfig`` fields (e.g. ``horizon=50``), so that config keys are
+            constructor keywords.
+    """
+
+    batch_locked = True
+
+    def __init__(self, instances: Sequence[Instance], config: SimConfig | None = None, num_envs: int = 64, *,
+                 sampler: SamplerArg = None, device: torch.device | str = "cpu", seed: int = 0,
+                 validate: bool = True, privileged: bool = True, **sim_overrides):
+        instances = list(instances)
+        if not instances:
+            raise ValueError("DrillEnv needs at least one Instance (got an empty list); build them with "
+                             "psp.anatomy.library.build_instances or psp.envs.make_env")
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        for inst in instances:
+            d = float(inst.gs.d_mm)
+            if not d > 0 or d != d or d == float("inf"):
+                raise ValueError(f"instance {inst.name} has drill diameter gs.d_mm={d}; it must be a finite "
+                                 "number > 0 mm (d = diameter_ratio * pedicle width: re-plan the instance)")
+        n = int(num_envs)
+        device = torch.device(device)
+        super().__init__(device=device, batch_size=torch.Size([n]))
+        if callable(sampler) and not isinstance(sampler, InstanceSampler):
+            sampler = sampler(instances)
+        if sampler is not None and not isinstance(sampler, InstanceSampler):
+            raise TypeError(f"sampler must be an InstanceSampler, a callable instances -> InstanceSampler or "
+                            f"None, got {type(sampler).__name__}")
+        self.sim = Simulator(instances, config, sampler=sampler, device=device, **sim_overrides)
+        self.instances = self.sim.instances
+        self.num_envs = n
+        self.validate = bool(validate)
+        self.privileged = bool(privileged)
+        self._generator = torch.Generator(device=device)
+        self._generator.manual_seed(int(seed))
+        self._state: SimState | None = None
+        # GS end points per instance in the unscaled anatomy, float[I, 3]
+        self._gs_entry = torch.tensor([list(i.gs.entry) for i in self.instances], dtype=torch.float32, device=device)
+        self._gs_exit = torch.tensor([list(i.gs.exit) for i in self.instances], dtype=torch.float32, device=device)
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    @property
+    def config(self) -> SimConfig:
+        return self.sim.config
+
+    @property
+    def sampler(self) -> InstanceSampler:
+        return self.sim.sampler
+
+    @property
+    def state(self) -> SimState:
+        """The simulator state of the N drills (after the first reset)."""
+        if self._state is None:
+            raise RuntimeError("the env has no state yet: call env.reset() first")
+        return self._state
+
+    def _make_specs(self) -> None:
+        n, dev, cfg = self.num_envs, self.device, self.sim.config
+        one = (n, 1)
+        obs = {}
+        if cfg.observation:
+            obs["observation"] = Bounded(low=0, high=2, shape=(n, *cfg.obs_shape), dtype=torch.uint8, device=dev)
+        obs["cost"] = Bounded(low=0.0, high=1.0, shape=one, dtype=torch.float32, device=dev)
+        obs["safe_distance"] = Bounded(low=0.0, high=float(cfg.l_max), shape=one, dtype=torch.float32, device=dev)
+        for k in FLOAT_INFO_KEYS[2:]:
+            obs[k] = Unbounded(shape=one, dtype=torch.float32, device=dev)
+        obs["tip_region"] = Categorical(n=len(REGION_NAMES), shape=one, dtype=torch.int64, device=dev)
+        obs["instance"] = Categorical(n=len(self.instances), shape=one, dtype=torch.int64, device=dev)
+        if self.privileged:
+            obs[PRIVILEGED_KEY] = Composite(
+                tip=Unbounded(shape=(n, 3), dtype=torch.float32, device=dev),
+                rot=Unbounded(shape=(n, 3, 3), dtype=torch.float32, device=dev),
+                gs_entry=Unbounded(shape=(n, 3), dtype=torch.float32, device=dev),
+                gs_exit=Unbounded(shape=(n, 3), dtype=torch.float32, device=dev),
+                gs_direction=Unbounded(shape=(n, 3), dtype=torch.float32, device=dev),
+                shape=(n,), device=dev,
+            )
+        self.observation_spec = Composite(obs, shape=(n,), device=dev)
+        self.action_spec = Categorical(n=NUM_ACTIONS, shape=(n,), dtype=torch.int64, device=dev)
+        self.reward_spec = Unbounded(shape=one, dtype=torch.float32, device=dev)
+        self.full_done_spec = Composite(
+            done=Categorical(n=2, shape=one, dtype=torch.bool, device=dev),
+            terminated=Categorical(n=2, shape=one, dtype=torch.bool, device=dev),
+            truncated=Categorical(n=2, shape=one, dtype=torch.bool, device=dev),
+            shape=(n,), device=dev,
+        )
+
+    # ------------------------------------------------------------------ helpers
+    def _pack(self, state: SimState, out: dict[str, torch.Tensor], reward: bool) -> TensorDict:
+        """Simulator outputs -> the env's TensorDict [N] (reward and done flags included)."""
+        n = self.num_envs
+        td = {}
+        if "observation" in out:
+            td["observation"] = out["observation"]
+        for k in FLOAT_INFO_KEYS:
+            td[k] = out[k].float().reshape(n, 1)
+        td["tip_region"] = out["tip_region"].long().reshape(n, 1)
+        td["instance"] = state.instance.reshape(n, 1)
+        if self.privileged:
+            td[PRIVILEGED_KEY] = TensorDict(self._privileged(state), batch_size=[n], device=self.device)
+        if reward:
+            td["reward"] = out["reward"].float().reshape(n, 1)
+            truncated = out["truncated"].reshape(n, 1)
+        else:
+            truncated = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        td["truncated"] = truncated
+        td["terminated"] = torch.zeros_like(truncated)
+        td["done"] = truncated.clone()
+        return TensorDict(td, batch_size=[n], device=self.device)
+
+    def _privileged(self, state: SimState) -> dict[str, torch.Tensor]:
+        """True pose and the episode's gold standard, world mm of the scaled anatomy.
+
+        The simulator scales the anatomy about the vertebra centre c (``InstanceSampler``):
+        x_world = c + k * (x_anatomy - c), so the GS end points map the same way and the GS
+        direction is the unit vector between them.
+        """
+        c = self.sim._center[state.grid]  # float[N, 3]; the simulator's scaling centre
+        k = state.scale
+        entry = c + k * (self._gs_entry[state.instance] - c)
+        exit_ = c + k * (self._gs_exit[state.instance] - c)
+        direction = exit_ - entry
+        direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        return {"tip": state.tip, "rot": state.rot, "gs_entry": entry, "gs_exit": exit_, "gs_direction": direction}
+
+    def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor | None:
+        """bool[N] from ``tensordict["_reset"]`` (bool[N, 1] or bool[N]); None = reset all."""
+        if tensordict is None or "_reset" not in tensordict.keys():
+            return None
+        mask = tensordict.get("_reset")
+        n = self.num_envs
+        if mask.dtype != torch.bool:
+            raise TypeError(f'"_reset" must be a bool tensor of shape [{n}, 1], got dtype {mask.dtype}')
+        if tuple(mask.shape) not in ((n, 1), (n,)):
+            raise ValueError(f'"_reset" must have shape [{n}, 1] (one flag per env, like "done"), '
+                             f"got {list(mask.shape)}")
+        return mask.reshape(n).to(self.device)
+
+    def _start_overrides(self, **kw) -> dict[str, torch.Tensor | None]:
+        """Check reset overrides (tip, rot, instance, scale): shape, finiteness, ranges."""
+        n = self.num_envs
+        shapes = {"tip": (n, 3), "rot": (n, 3, 3), "instance": (n,), "scale": (n, 3)}
+        unknown = set(kw) - set(shapes)
+        if unknown:
+            raise TypeError(f"unknown reset argument(s) {sorted(unknown)}; DrillEnv.reset takes "
+                            f"{sorted(shapes)} (and set_state, which it ignores)")
+        out = {}
+        for name, shape in shapes.items():
+            v = kw.get(name)
+            if v is None:
+                out[name] = None
+                continue
+            v = torch.as_tensor(v, device=self.device)
+            if tuple(v.shape) != shape:
+                raise ValueError(f"reset {name} must have shape {list(shape)}, got {list(v.shape)}")
+            if name == "instance":
+                if v.is_floating_point() or v.dtype == torch.bool:
+                    raise TypeError(f"reset instance must be an integer tensor, got {v.dtype}")
+                if bool(((v < 0) | (v >= len(self.instances))).any()):
+                    raise ValueError(f"reset instance values must lie in 0..{len(self.instances) - 1}, "
+                                     f"got {v.unique().tolist()}")
+            else:
+                v = v.float()
+                if not bool(torch.isfinite(v).all()):
+                    raise ValueError(f"reset {name} contains NaN or inf: a drill pose must be finite")
+                if name == "rot":
+                    err = (v.transpose(1, 2) @ v - torch.eye(3, device=self.device)).abs().amax()
+                    det = torch.linalg.det(v)
+                    if bool(err > 1e-3) or bool((det < 0).any()):
+                        raise ValueError("reset rot must be rotation matrices (orthonormal, det +1, columns "
+                                         f"e_x, e_y, e_z); max |R^T R - I| = {float(err):.2e}")
+                if name == "scale" and bool((v <= 0).any()):
+                    raise ValueError("reset scale must be > 0 per axis")
+            out[name] = v
+        return out
+
+    # ------------------------------------------------------------------ EnvBase hooks
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        kwargs.pop("set_state", None)  # no state to honour: a reset always draws (or takes) a start
+        start = self._start_overrides(**kwargs)
+        mask = self._reset_mask(tensordict)
+        if self._state is None:
+            # first reset: every env starts (a partial mask has nothing to keep yet)
+            state, out = self.sim.initial_state(self.num_envs, self._generator, **start)
+        else:
+            if mask is None:
+                mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+            state, out = self.sim.reset(self._state, mask, self._generator, **start)
+        self._state = state
+        return self._pack(state, out, reward=False)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = self.state
+        action = tensordict.get("action")
+        if self.validate:
+            action = self._check_action(action)
+        state, out = self.sim.step(state, action.reshape(self.num_envs), self._generator)
+        self._state = state
+        return self._pack(state, out, reward=True)
+
+    def _check_action(self, action: torch.Tensor) -> torch.Tensor:
+        n = self.num_envs
+        if action.is_floating_point() or action.dtype == torch.bool or action.is_complex():
+            raise TypeError(f'"action" must be an integer tensor (indices 0..{NUM_ACTIONS - 1}), got {action.dtype}')
+        if tuple(action.shape) not in ((n,), (n, 1)):
+            raise ValueError(f'"action" must have shape [{n}] (one index per env), got {list(action.shape)}')
+        bad = (action < 0) | (action >= NUM_ACTIONS)
+        if bool(bad.any()):  # the one host sync of a validated step
+            raise ValueError(f'"action" values must lie in 0..{NUM_ACTIONS - 1}; got '
+                             f"{sorted(set(action[bad].tolist()))} (envs {bad.nonzero()[:, 0].tolist()[:10]})")
+        return action
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._generator.manual_seed(int(seed))
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(num_envs={self.num_envs}, instances={len(self.instances)}, "
+                f"obs={self.sim.obs_shape}, horizon={self.sim.config.horizon}, device={self.device})")
