@@ -52,11 +52,13 @@ for each axis at once, the largest ball that fits along it, which screens thousa
 (lattice x direction cone) for PW and for the GS with one gather each; the best ones are
 refined on a finer angle and lattice; the best few of those are then judged exactly with the
 full cylinder sampling, which alone decides PW, the exit point, safety and the lengths.
-Results are cached on disk by a hash of the grid bytes and the planner config.
+Results are cached on disk by a hash of the grid bytes, the planner config and the source of
+the planner and of the simulator code it uses (a change to either never serves a stale plan).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -79,8 +81,44 @@ from psp.sim.frames import frame_from_direction
 from psp.sim.grids import GridBank
 from psp.sim.measure import bone_mask, cancellous_length, is_safe, preserve_length
 
-PLANNER_VERSION = "1"
+PLANNER_VERSION = "2"  # bump whenever planner results change (the cache keys on it)
 _DTYPE = torch.float32
+
+
+_CODE_HASH: str | None = None
+
+
+def _code_hash() -> str:
+    """Hash of the source of everything that decides a plan: this planner and the simulator's
+    sampling and safety code. Part of the cache key, so a change to any of them (a new
+    integration rule in ``psp.sim.measure``, say) never serves a stale plan."""
+    global _CODE_HASH
+    if _CODE_HASH is None:
+        import psp.sim.cylinder
+        import psp.sim.frames
+        import psp.sim.grids
+        import psp.sim.measure
+
+        h = hashlib.blake2b(digest_size=8)
+        for mod in (psp.sim.cylinder, psp.sim.frames, psp.sim.grids, psp.sim.measure):
+            h.update(Path(mod.__file__).read_bytes())
+        h.update(Path(__file__).read_bytes())
+        _CODE_HASH = h.hexdigest()
+    return _CODE_HASH
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """Run with n torch intra-op threads, restoring the previous setting afterwards."""
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def default_cache_dir() -> Path:
@@ -248,7 +286,9 @@ class GoldStandardPlanner:
             (whole voxels; None = the grid's own spacing). Coarser is faster but ranks PW
             axes less well (1 mm on a 0.5 mm grid lost up to 0.6 mm of PW on Duke).
         cache_dir: where results are cached (None: ``default_cache_dir()``; "" disables).
-        device: torch device for the batched search.
+        num_threads: torch intra-op threads while planning (restored afterwards; None leaves
+            torch's setting). The tensors are ~1e6 elements, too small to gain from threads,
+            and on a shared CPU oversubscribed threads made planning 10x slower.
     """
 
     def __init__(
@@ -276,7 +316,7 @@ class GoldStandardPlanner:
         num_exact_pw: int = 3,
         edt_spacing_mm: float | None = None,
         cache_dir: str | os.PathLike | None = None,
-        device: str = "cpu",
+        num_threads: int | None = 1,
     ):
         if not 0 < diameter_ratio <= 1:
             raise ValueError(f"diameter_ratio must be in (0, 1], got {diameter_ratio}")
@@ -330,7 +370,10 @@ class GoldStandardPlanner:
         self.num_exact_pw = int(num_exact_pw)
         self.edt_spacing_mm = None if edt_spacing_mm is None else float(edt_spacing_mm)
         self.cache_dir = cache_dir
-        self.device = device
+        self.device = "cpu"  # the search is small and gather-bound: CPU only
+        if num_threads is not None and num_threads < 1:
+            raise ValueError(f"num_threads must be >= 1 or None, got {num_threads}")
+        self.num_threads = num_threads
 
     # ------------------------------------------------------------------ public API
     def config(self) -> dict:
@@ -342,15 +385,15 @@ class GoldStandardPlanner:
                 "num_seeds", "num_exact", "num_exact_pw", "edt_spacing_mm")
         return {k: getattr(self, k) for k in keys}
 
-    def plan(self, anat: VertebraAnatomy, side: str, _prep: _Prepared | None = None) -> GoldStandard:
+    def plan(self, anat: VertebraAnatomy, side: str) -> GoldStandard:
         """PW, d and GS of one (vertebra, side); cached on disk."""
         _side_sign(side)
         key = self.cache_key(anat, side)
         cached = self._cache_load(key)
         if cached is not None:
             return cached
-        prep = _prep if _prep is not None else _Prepared(anat, self.device, self.edt_spacing_mm)
-        gs = self._plan(prep, side)
+        with _torch_threads(self.num_threads):
+            gs = self._plan(_Prepared(anat, self.device, self.edt_spacing_mm), side)
         self._cache_store(key, gs)
         return gs
 
@@ -363,9 +406,10 @@ class GoldStandardPlanner:
             key = self.cache_key(anat, side)
             gs = self._cache_load(key)
             if gs is None:
-                if prep is None:
-                    prep = _Prepared(anat, self.device, self.edt_spacing_mm)
-                gs = self._plan(prep, side)
+                with _torch_threads(self.num_threads):
+                    if prep is None:
+                        prep = _Prepared(anat, self.device, self.edt_spacing_mm)
+                    gs = self._plan(prep, side)
                 self._cache_store(key, gs)
             out.append(Instance(human=anat.human, level=anat.level, side=side, grid=anat.grid,
                                 midline_x=float(anat.midline_x), gs=gs))
@@ -380,7 +424,7 @@ class GoldStandardPlanner:
         g = anat.grid
         h = hashlib.blake2b(digest_size=16)
         h.update(np.ascontiguousarray(g.labels).tobytes())
-        meta = dict(version=PLANNER_VERSION, shape=list(g.shape), spacing=float(g.spacing),
+        meta = dict(version=PLANNER_VERSION, code=_code_hash(), shape=list(g.shape), spacing=float(g.spacing),
                     origin=[float(v) for v in g.origin], midline_x=float(anat.midline_x), side=side,
                     config=self.config())
         h.update(json.dumps(meta, sort_keys=True).encode())
@@ -528,8 +572,12 @@ class GoldStandardPlanner:
                 f"{name}: no straight cylinder passes through the pedicle into the body: no axis "
                 f"through the isthmus slice (y = {region.isthmus_y:.1f} mm) stays in bone for "
                 f"{self.into_body_mm} mm beyond it within the search cone")
-        seeds = self._seeds(pw_scr, p, t_deg, a_deg)
-        fp, ft, fa = self._refine_set(seeds, p, t_deg, a_deg)
+        # GS seeds from the same screen with d estimated from the screened PW (the exact PW
+        # differs by a fraction of a voxel); both refinements are screened in one batch.
+        d_est = self.diameter_ratio * float(pw_scr.max())
+        g_coarse = self._gs_screen(scr, d_est, h_screen)
+        seeds = list(dict.fromkeys(self._seeds(pw_scr, p, t_deg, a_deg) + self._seeds(g_coarse, p, t_deg, a_deg)))
+        fp, ft, fa, _ = self._refine_set(seeds, p, t_deg, a_deg)
         fscr = self._screen(prep, fp, ft, fa, sign, s, i0)
         fpw = self._pw_screen(fscr, prep.spacing)
         order = torch.argsort(fpw, descending=True)[: self.num_exact_pw]
@@ -549,22 +597,10 @@ class GoldStandardPlanner:
             raise ValueError(f"{name}: no safe cylinder passes through the pedicle into the body "
                              "under the exact cylinder sampling")
         d = self.diameter_ratio * pw
-
-        # GS: screen the same coarse set (and the PW refinement set) for diameter d.
-        all_p = torch.cat([p, fp])
-        all_t = torch.cat([t_deg, ft])
-        all_a = torch.cat([a_deg, fa])
-        all_scr = {k: torch.cat([scr[k], fscr[k]]) for k in scr}
-        g_scr = self._gs_screen(all_scr, d, h_screen)
-        if not (g_scr > 0).any():
-            g_scr = torch.where(torch.arange(len(g_scr)) == len(p) + pw_axis, 1.0, g_scr)
-        seeds = self._seeds(g_scr, all_p, all_t, all_a)
-        gp, gt, ga = self._refine_set(seeds, all_p, all_t, all_a)
-        gscr = self._screen(prep, gp, gt, ga, sign, s, i0)
-        gsc = self._gs_screen(gscr, d, h_screen)
+        gsc = self._gs_screen(fscr, d, h_screen)
         # Exact judgement of the best refined axes, plus the PW axis (always feasible for d < PW).
         order = torch.argsort(gsc, descending=True)[: self.num_exact].tolist()
-        cand = [(gp[j], gt[j], ga[j]) for j in order if gsc[j] > 0]
+        cand = [(fp[j], ft[j], fa[j]) for j in order if gsc[j] > 0]
         cand.append((fp[pw_axis], ft[pw_axis], fa[pw_axis]))
         best = None
         for cp, ct, ca in cand:
@@ -680,13 +716,15 @@ class GoldStandardPlanner:
         return kept
 
     def _refine_set(self, seeds: list[int], p: torch.Tensor, t: torch.Tensor, a: torch.Tensor):
-        """Fine angles within half a coarse step and half-lattice (x, z) offsets around each seed."""
+        """Fine angles within half a coarse step and fine (x, z) offsets within half a coarse
+        lattice cell around each seed. Returns p float[N, 3], t, a float[N], owner int64[N]
+        (index of the seed in ``seeds``)."""
         k = int(round(0.5 * self.coarse_angle_step_deg / self.fine_angle_step_deg))
         dang = self.fine_angle_step_deg * torch.arange(-k, k + 1, dtype=torch.float64)
         n_off = int(math.floor(0.5 * self.coarse_lattice_mm / self.fine_lattice_mm + 1e-9))
         off = self.fine_lattice_mm * torch.arange(-n_off, n_off + 1, dtype=torch.float64)
-        ps, ts, as_ = [], [], []
-        for j in seeds:
+        ps, ts, as_, owners = [], [], [], []
+        for i, j in enumerate(seeds):
             tj = (t[j] + dang).clamp(*self.transverse_range_deg).unique()
             aj = (a[j] + dang).clamp(*self.sagittal_range_deg).unique()
             T, A, OX, OZ = torch.meshgrid(tj, aj, off, off, indexing="ij")
@@ -697,7 +735,8 @@ class GoldStandardPlanner:
             ps.append(pj)
             ts.append(T.reshape(-1))
             as_.append(A.reshape(-1))
-        return torch.cat(ps), torch.cat(ts), torch.cat(as_)
+            owners.append(torch.full((n,), i, dtype=torch.int64))
+        return torch.cat(ps), torch.cat(ts), torch.cat(as_), torch.cat(owners)
 
     # ------------------------------------------------------------------ exact judgement
     def _axial_step(self, prep: _Prepared) -> float:
