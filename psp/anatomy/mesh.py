@@ -13,8 +13,8 @@ mm), so the planner and the simulator use it unchanged.
 - ``axes``: where each mesh axis points, e.g. ``"x:anterior,y:left,z:superior"`` (the ArtiSynth
   lumbar meshes). Directions: left, right, anterior, posterior, superior, inferior; each
   anatomical axis exactly once. W = P p with P the signed permutation this names.
-- Bone: open3d's RaycastingScene occupancy at the voxel centres (a voxel is bone when its
-  centre is inside the surface), split into a cortical shell (``cortex_mm``, default the
+- Bone: a voxel is bone when its centre is inside the surface (ray parity along the grid
+  columns with open3d's RaycastingScene, 2-of-3 vote over the axes), split into a cortical shell (``cortex_mm``, default the
   human's) and cancellous core by distance to the surface, as for NIfTI label maps.
 - Soft tissue: the procedural generator's recipe with the chosen human's parameters
   (``psp.anatomy.humans.load_human``: paraspinal muscle depth, subcutaneous fat, psoas size,
@@ -207,13 +207,48 @@ def infer_units(extent_native: float) -> str:
     )
 
 
+def _parity_along(scene, lo_w: np.ndarray, spacing: float, shape: tuple[int, int, int], axis: int) -> np.ndarray:
+    """Inside test of every voxel centre by ray parity, one ray per grid column along ``axis``.
+
+    A ray starts one voxel before the box and runs along +axis; the voxel centre at distance
+    s along it is inside when an odd number of surface hits lie before s (the mesh is closed).
+    Ray origins are nudged off the lattice by 1e-3 voxel so rays do not run exactly through
+    vertices of meshes that sit on the lattice. Returns bool[shape].
+    """
+    import open3d as o3d
+
+    b, c = (a for a in range(3) if a != axis)
+    nb, nc, na = shape[b], shape[c], shape[axis]
+    ub = lo_w[b] + spacing * (np.arange(nb) + 1.3e-3)
+    uc = lo_w[c] + spacing * (np.arange(nc) + 0.7e-3)
+    gb, gc = np.meshgrid(ub, uc, indexing="ij")
+    rays = np.zeros((nb * nc, 6), dtype=np.float32)
+    rays[:, b] = gb.ravel()
+    rays[:, c] = gc.ravel()
+    start = lo_w[axis] - spacing
+    rays[:, axis] = start
+    rays[:, 3 + axis] = 1.0  # unit direction: t_hit is in mm
+    hits = {k: v.numpy() for k, v in scene.list_intersections(o3d.core.Tensor(rays)).items()}
+    splits, t = hits["ray_splits"].astype(np.int64), hits["t_hit"].astype(np.float64)
+    ray_of_hit = np.repeat(np.arange(nb * nc), np.diff(splits))
+    # first voxel centre (distance spacing * (k + 1) from the start) beyond each hit
+    k = np.ceil(t / spacing - 1.0).astype(np.int64)
+    keep = (k < na) & (t > 0)
+    k = np.clip(k, 0, None)
+    diff = np.zeros((nb * nc, na + 1), dtype=np.int32)
+    np.add.at(diff, (ray_of_hit[keep], k[keep]), 1)
+    inside = (np.cumsum(diff[:, :na], axis=1) % 2).astype(bool).reshape(nb, nc, na)
+    return np.moveaxis(inside, 2, axis) if axis != 2 else inside
+
+
 def _occupancy(vertices: np.ndarray, triangles: np.ndarray, origin: np.ndarray, spacing: float,
                shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray] | None:
     """Inside-the-surface test at the voxel centres of the grid's sub-box around the mesh.
 
-    Returns (lo int[3], bool[sub-box]) or None when the mesh misses the grid. Ray parity with
-    3 rays per point (open3d RaycastingScene.compute_occupancy, nsamples=3) so a ray that grazes
-    an edge does not flip a voxel.
+    Returns (lo int[3], bool[sub-box]) or None when the mesh misses the grid. Ray parity along
+    the grid columns of all three axes (open3d RaycastingScene.list_intersections, one ray
+    per column) and a 2-of-3 vote, so a ray that grazes an edge or vertex (and counts it twice
+    or not at all) cannot flip a column.
     """
     import open3d as o3d
 
@@ -223,10 +258,10 @@ def _occupancy(vertices: np.ndarray, triangles: np.ndarray, origin: np.ndarray, 
         return None
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
-    axes = [origin[a] + spacing * np.arange(lo[a], hi[a]) for a in range(3)]
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
-    occ = scene.compute_occupancy(o3d.core.Tensor(pts), nsamples=3).numpy().astype(bool)
-    return lo, occ
+    sub = tuple(int(v) for v in hi - lo)
+    lo_w = origin + spacing * lo
+    votes = sum(_parity_along(scene, lo_w, spacing, sub, a).astype(np.uint8) for a in range(3))
+    return lo, votes >= 2
 
 
 def load_mesh_anatomy(

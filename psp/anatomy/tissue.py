@@ -323,22 +323,33 @@ def discs_between_bodies(bone: np.ndarray, canal: np.ndarray, spacing: float,
         bool[X, Y, Z] disc voxels (disjoint from bone and canal).
     """
     bone = np.asarray(bone, dtype=bool)
+    out = np.zeros_like(bone)
     n = int(np.floor(max_gap_mm / spacing))
-    if n < 1:
-        return np.zeros_like(bone)
-    # last bone index at or below k and first at or above k, per column, by running maxima
-    nz = bone.shape[2]
-    k = np.arange(nz)[None, None, :]
-    below = np.maximum.accumulate(np.where(bone, k, -(10**6)), axis=2)
-    above = np.minimum.accumulate(np.where(bone, k, 10**6)[:, :, ::-1], axis=2)[:, :, ::-1]
-    gap = (below >= 0) & (above < nz) & (above - below - 1 <= n) & ~bone
+    if n < 1 or not bone.any():
+        return out
+    cols = bone.any(axis=2)
+    if footprint is not None:
+        cols &= np.asarray(footprint, dtype=bool)
+    if not cols.any():
+        return out
+    # only the x-y box of the columns that can hold a disc
+    ix = np.flatnonzero(cols.any(axis=1))
+    iy = np.flatnonzero(cols.any(axis=0))
+    sx, sy = slice(ix[0], ix[-1] + 1), slice(iy[0], iy[-1] + 1)
+    b = bone[sx, sy]
+    # last bone index at or below k and first at or above k, per column, by running extrema
+    nz = b.shape[2]
+    k = np.arange(nz, dtype=np.int32)[None, None, :]
+    below = np.maximum.accumulate(np.where(b, k, np.int32(-(10**6))), axis=2)
+    above = np.minimum.accumulate(np.where(b, k, np.int32(10**6))[:, :, ::-1], axis=2)[:, :, ::-1]
+    gap = (below >= 0) & (above < nz) & (above - below - 1 <= n) & ~b
+    gap &= cols[sx, sy][:, :, None]
     canal = np.asarray(canal, dtype=bool)
     ys = np.arange(bone.shape[1])[None, :, None]
     front = np.where(canal, ys, -1).max(axis=(0, 1))  # int[Z], most anterior canal row per slice
-    gap &= ys > front[None, None, :]
-    if footprint is not None:
-        gap &= np.asarray(footprint, dtype=bool)[:, :, None]
-    return gap & ~canal
+    gap &= (ys[:, sy] > front[None, None, :])
+    out[sx, sy] = gap & ~canal[sx, sy]
+    return out
 
 
 # ---------------------------------------------------------------------------

@@ -16,6 +16,8 @@ from psp.anatomy.tissue import AnatomyImportWarning
 o3d = pytest.importorskip("open3d")
 
 R_RING, R_TUBE = 15.0, 6.0  # mm: a ring 42 mm across around a hole 18 mm wide (the "canal")
+# off the 1 mm lattice, so no voxel centre lies exactly on the surface (where inside is a tie)
+SHIFT = (0.37, 0.21, 0.13)
 
 
 def torus(scale: float = 1.0, perm=(0, 1, 2), shift=(0.0, 0.0, 0.0)):
@@ -36,7 +38,7 @@ def save(path, mesh):
 @pytest.fixture(scope="module")
 def ring_mm(tmp_path_factory):
     d = tmp_path_factory.mktemp("ring")
-    save(d / "L3.ply", torus())
+    save(d / "L3.ply", torus(shift=SHIFT))
     (va,) = load_mesh_anatomy(d, units=None, axes="x:left,y:anterior,z:superior", spacing=1.0)
     return va
 
@@ -102,12 +104,16 @@ def test_ring_mesh_becomes_bone_canal_and_soft_tissue(ring_mm):
     g = ring_mm.grid
     assert ring_mm.level == "L3" and ring_mm.human.startswith("ring") and g.spacing == 1.0
     # the tube's centre line (radius 15 mm) is cancellous, its surface cortical, its hole the canal
+    # (the ring's centre is at SHIFT; its outer surface crosses the +x axis at x = 21.37 mm:
+    # the voxel centred at 21 is 0.37 mm deep, cortical; at 20, 1.37 mm deep, cancellous)
     assert g.label_at(np.array([15.0, 0.0, 0.0]))[()] == CANCELLOUS
     assert g.label_at(np.array([-15.0, 0.0, 0.0]))[()] == CANCELLOUS
-    assert g.label_at(np.array([15.0 + R_TUBE - 0.5, 0.0, 0.0]))[()] == CORTICAL
+    assert g.label_at(np.array([21.0, 0.0, 0.0]))[()] == CORTICAL
+    assert g.label_at(np.array([20.0, 0.0, 0.0]))[()] == CANCELLOUS
+    assert g.label_at(np.array([22.0, 0.0, 0.0]))[()] not in (CORTICAL, CANCELLOUS)
     assert g.label_at(np.array([0.0, 0.0, 0.0]))[()] == NOGO
     assert g.label_at(np.array([0.0, 0.0, 10.0]))[()] == NOGO  # the canal continues above the ring
-    assert abs(ring_mm.midline_x) <= 0.5
+    assert abs(ring_mm.midline_x - SHIFT[0]) <= 0.5
     counts = g.counts()
     assert (counts > 0).all(), counts  # air behind the skin, fat, muscle, bone, vessels
     # Duke's soft tissue: the muscle lies behind the ring, the skin behind the muscle, air behind that
@@ -122,7 +128,7 @@ def test_ring_mesh_becomes_bone_canal_and_soft_tissue(ring_mm):
 
 def test_units_and_axes_give_the_same_anatomy(ring_mm, tmp_path):
     # the same ring written in metres with mesh axes (x superior, y left, z anterior)
-    save(tmp_path / "L3.stl", torus(scale=1e-3, perm=(2, 0, 1)))
+    save(tmp_path / "L3.stl", torus(scale=1e-3, perm=(2, 0, 1), shift=SHIFT))
     # file vertex (a, b, c) = (z, x, y) of the mm ring, so mesh x = superior, y = left, z = anterior
     (va,) = load_mesh_anatomy(tmp_path, axes="x:superior,y:left,z:anterior", spacing=1.0)
     assert va.meta["units"] == "m"
