@@ -53,9 +53,21 @@ def is_safe_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int,
     return ~(touches_nogo_counts(nogo) | broke_through_counts(bone, num_disk, tip_exit_fraction))
 
 
+def _trapezoid(frac: torch.Tensor, axial_step: float) -> torch.Tensor:
+    """step * (f_0 / 2 + f_1 + ... + f_(S-2) + f_(S-1) / 2): the trapezoid rule over [0, (S-1) step].
+
+    Slice 0 sits on the tip and stands for only the half step behind it; counting it whole
+    would add step / 2 of tissue ahead of the tip.
+    """
+    total = frac.sum(dim=-1)
+    if frac.shape[-1] > 1:
+        total = total - 0.5 * (frac[..., 0] + frac[..., -1])
+    return axial_step * total
+
+
 def cancellous_length_counts(cancellous: torch.Tensor, num_disk: int, axial_step: float) -> torch.Tensor:
-    """float[N] mm: b = step * sum_s (cancellous samples of slice s) / C."""
-    return axial_step * (cancellous.float() / num_disk).sum(dim=-1)
+    """float[N] mm: b = |V_drill ∩ V_can| / (pi d^2 / 4), trapezoid rule over the slices' cancellous fractions."""
+    return _trapezoid(cancellous.float() / num_disk, axial_step)
 
 
 def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int, num_ahead: int,
@@ -115,11 +127,11 @@ def is_safe(labels: torch.Tensor, tip_exit_fraction: float = 0.0) -> torch.Tenso
 
 
 def cancellous_length(labels: torch.Tensor, axial_step: float) -> torch.Tensor:
-    """float[N] mm: b = |V_drill ∩ V_can| / (pi d^2/4) = step * sum_s (cancellous fraction of slice s)."""
+    """float[N] mm: b = |V_drill ∩ V_can| / (pi d^2/4): trapezoid rule over the slices' cancellous fractions."""
     return cancellous_length_counts((labels == CANCELLOUS).sum(dim=-1, dtype=torch.int32), labels.shape[-1],
                                     axial_step)
 
 
 def preserve_length(labels: torch.Tensor, axial_step: float) -> torch.Tensor:
-    """float[N] mm: preserve volume under the cylinder / (pi d^2/4), without union over time."""
-    return axial_step * (labels == PRESERVE).float().mean(dim=-1).sum(dim=-1)
+    """float[N] mm: preserve volume under the cylinder / (pi d^2/4), without union over time (trapezoid rule)."""
+    return _trapezoid((labels == PRESERVE).float().mean(dim=-1), axial_step)

@@ -163,7 +163,7 @@ class ReferenceSim:
 
     # ------------------------------------------------------------ measures
     def unsafe_after(self, d: RefDrill, deltas: np.ndarray, radius_delta: float = 0.0) -> np.ndarray:
-        """bool[len(deltas)]: SPEC 5 verdict with the tip moved forward by each delta (mm) along e_x.
+        """bool[len(deltas)]: SPEC 5 verdict with the tip moved forward by each delta (mm, < 0 = back) along e_x.
 
         A translation by delta turns the voxel centre at t (behind the current tip) into one at
         t + delta behind the new tip; so one set of centres with t in [-max delta, L] answers
@@ -172,7 +172,8 @@ class ReferenceSim:
         """
         deltas = np.asarray(deltas, np.float64)
         L = self.config.drill_length
-        _, lab, t = self.cylinder_voxels(d, radius_delta=radius_delta, t_min=-float(deltas.max()), t_max=L)
+        _, lab, t = self.cylinder_voxels(d, radius_delta=radius_delta, t_min=-max(float(deltas.max()), 0.0),
+                                         t_max=L - min(float(deltas.min()), 0.0))
         tt = t[None, :] + deltas[:, None]
         inside = (tt >= 0) & (tt <= L)
         nogo = np.any(inside & (lab == NOGO)[None, :], axis=1)

@@ -1,0 +1,153 @@
+"""Worked-by-hand checks of the simulator on the slab anatomy (tests/sim/synthetic.py).
+
+Layout (1 mm voxels; voxel j along y covers world y in [j, j + 1); x and z faces on integers):
+muscle y in [30, 60); bone block y in [60, 100) with a 1 mm cortex, so cancellous y in [61, 99),
+x in [-19, 19), z in [-14, 14). The no-go cylinder (when present) runs along y over the bone
+range, axis x = -12, z = 0, radius 4: its voxels cover x in [-16, -8) around z = 0.
+
+The drill diameter d = 2 sqrt(32 / pi) = 6.383 mm has area exactly 32 mm^2, and a disk of that
+radius centred on a voxel corner (x = 10 or -5.5 +- 0.5..., z = 0) contains exactly 32 voxel
+centres (half-integer lattice points (a + 1/2, b + 1/2) with (a + 1/2)^2 + (b + 1/2)^2 <= 10.19:
+8 per quadrant: (.5,.5) (.5,1.5) (1.5,.5) (.5,2.5) (2.5,.5) (1.5,1.5) (1.5,2.5) (2.5,1.5)),
+so one voxel layer of damage is exactly 32 / 32 = 1 mm. Axial step h = 0.9 mm: the slices of a
+tip at y0 along +y sit at y0 - 0.9 k, and a slice is in a layer j when floor(y) = j.
+Motion noise is off (unit_noise = 0), so every step moves exactly by the table's scale.
+"""
+
+import math
+
+import pytest
+import torch
+
+from psp.sim import SimConfig, Simulator
+from psp.sim.frames import frame_from_direction
+from psp.sim.reference import ReferenceSim
+from tests.sim.synthetic import slab_anatomy
+
+D = 2.0 * math.sqrt(32.0 / math.pi)
+H = 0.9
+FWD, BACK = 0, 1
+
+
+@pytest.fixture(scope="module")
+def world():
+    inst = slab_anatomy(d_mm=D, nogo_center_x=-12.0, nogo_radius=4.0)
+    cfg = SimConfig(observation=False)
+    return Simulator(inst, cfg), ReferenceSim(inst, cfg)
+
+
+def place(sim, x, y, instance=0, n=1):
+    """Reset n drills at (x, y, 0) pointing +y on the given instance (0 left, 1 right)."""
+    tip = torch.tensor([[x, y, 0.0]]).expand(n, 3)
+    rot = frame_from_direction(torch.tensor([[0.0, 1.0, 0.0]])).expand(n, 3, 3)
+    return sim.initial_state(n, torch.Generator().manual_seed(0), instance=torch.full((n,), instance),
+                             tip=tip, rot=rot)
+
+
+def step(sim, state, action):
+    a = torch.tensor([action])
+    return sim.step(state, a, unit_noise=torch.zeros(1, 5))
+
+
+def test_straight_insertion_penetration_is_the_slab_depth_crossed(world):
+    sim, ref = world
+    # tip at y = 75.3: cancellous crossed 75.3 - 61 = 14.3 mm. Slices 75.3 - 0.9 k >= 61 for
+    # k = 0..15: 16 full slices, the tip slice weighted 1/2 (trapezoid rule) -> b = 15.5 * 0.9
+    # = 13.95 mm (within one step of 14.3).
+    _, out = place(sim, 10.0, 75.3)
+    assert out["penetration_mm"].item() == pytest.approx(13.95, abs=1e-4)
+    assert abs(out["penetration_mm"].item() - 14.3) <= H
+    # the reference counts voxel centres y = 61.5 .. 74.5: 14 layers * 32 / 32 = 14 mm
+    d = ref.start(0, [10.0, 75.3, 0.0], frame_from_direction(torch.tensor([0.0, 1.0, 0.0])).double().numpy())
+    assert d.penetration == pytest.approx(14.0)
+    # nearly through: slices in [61, 99) from a tip at 98.3: k = 0..41 -> 41.5 * 0.9 = 37.35 (crossed 37.3)
+    _, out = place(sim, 10.0, 98.3)
+    assert out["penetration_mm"].item() == pytest.approx(37.35, abs=1e-4)
+
+
+def test_damage_is_the_muscle_thickness_crossed_and_does_not_grow(world):
+    sim, _ = world
+    # tip at y = 45.3 in the muscle: layers 30..44 have their centres behind the tip -> 15 mm
+    _, out = place(sim, 10.0, 45.3)
+    assert out["damage_mm"].item() == pytest.approx(15.0, abs=1e-4)
+    # through the whole muscle: 30 layers -> 30 mm
+    state, out = place(sim, 10.0, 75.3)
+    assert out["damage_mm"].item() == pytest.approx(30.0, abs=1e-4)
+    # back and forth along the same line: the union does not grow
+    for a in (BACK, BACK, FWD, BACK, FWD, FWD, FWD, BACK):
+        state, out = step(sim, state, a)
+        assert out["damage_mm"].item() == pytest.approx(30.0, abs=1e-4)
+        assert out["r_dam"].item() == pytest.approx(0.0, abs=1e-6)
+    assert state.damage_voxels.item() == 30 * 32 == int(state.record[0, :-1].sum())
+
+
+def test_touching_no_go_costs_one(world):
+    sim, ref = world
+    # drill axis at x = -3: wall at -6.19, 1.8 mm from the no-go face x = -8 -> safe
+    _, out = place(sim, -3.0, 70.3, instance=1)
+    assert out["cost"].item() == 0.0
+    # axis at x = -5.5: wall at -8.69 reaches into the no-go voxels [-9, -8) -> unsafe;
+    # the reference agrees: no-go centre (-8.5, +-0.5) is 3.04 mm < 3.19 from the axis
+    _, out = place(sim, -5.5, 70.3, instance=1)
+    assert out["cost"].item() == 1.0 and out["safe_distance"].item() == 0.0
+    d = ref.start(1, [-5.5, 70.3, 0.0], frame_from_direction(torch.tensor([0.0, 1.0, 0.0])).double().numpy())
+    assert d.cost == 1.0
+    # approaching it from the muscle at y = 50.3: the no-go starts at y = 60, 9.7 mm ahead.
+    # The tip slice reaches it for 50.3 + 0.9 m >= 60, m = 11: l_safe = 9.9 in (9.7 - h, 9.7 + h]
+    _, out = place(sim, -5.5, 50.3, instance=1)
+    assert out["safe_distance"].item() == pytest.approx(9.9, abs=1e-4)
+
+
+def test_breaking_through_the_far_cortex(world):
+    sim, _ = world
+    # from the muscle (y = 50.3) straight forward: soft steps of 4 mm to 62.3, then cancellous
+    # steps of 2 mm to 98.3 (j = 98, last cancellous layer), then one more step to 100.3 where
+    # the tip slice has left the bone (j = 100 is free tissue) while the shaft is in bone.
+    state, out = place(sim, 10.0, 50.3)
+    ys = [50.3]
+    while ys[-1] < 98.0:
+        state, out = step(sim, state, FWD)
+        ys.append(state.tip[0, 1].item())
+        assert out["cost"].item() == 0.0
+    assert ys[:4] == pytest.approx([50.3, 54.3, 58.3, 62.3], abs=1e-4)
+    assert ys[-1] == pytest.approx(98.3, abs=1e-4)
+    # the step before: analytic distance to the exit face y = 100 is 1.7 mm; the first slice
+    # translation that leaves bone is m = 2 (98.3 + 1.8 >= 100): l_safe = 1.8 in [1.7, 1.7 + h)
+    l_before = out["safe_distance"].item()
+    assert l_before == pytest.approx(1.8, abs=1e-4)
+    assert 1.7 <= l_before < 1.7 + H
+    b_before = out["penetration_mm"].item()
+    assert b_before == pytest.approx(37.35, abs=1e-4)  # slices k = 0..41 in [61, 99), tip slice halved
+    state, out = step(sim, state, FWD)
+    assert state.tip[0, 1].item() == pytest.approx(100.3, abs=1e-4)
+    assert out["cost"].item() == 1.0 and out["safe_distance"].item() == 0.0
+    # now slices k = 2..43 (98.5 .. 61.6) are cancellous, none at an end: b = 42 * 0.9 = 37.8, so
+    # r_bone = 37.8 - 37.35 = 0.45; r_enter = -(1 - c_prev) * c * sum(r_bone) = -37.8 (b went
+    # 0 -> 37.8 on the target side); r_recover = -1 (forward while unsafe)
+    assert out["penetration_mm"].item() == pytest.approx(37.8, abs=1e-4)
+    assert out["r_bone"].item() == pytest.approx(0.45, abs=1e-4)
+    assert out["r_enter"].item() == pytest.approx(-37.8, abs=1e-3)
+    assert out["r_recover"].item() == -1.0
+    # r = 1.0 * 0.45 + 0.01 * 0 + 0.4 * (-37.8) + 2.0 * (-1) = -16.67
+    assert out["reward"].item() == pytest.approx(-16.67, abs=1e-3)
+    # backing out (the tip is in free tissue: 4 mm back to 96.3) is safe again: no r_enter, no r_recover
+    state, out = step(sim, state, BACK)
+    assert out["cost"].item() == 0.0 and out["r_enter"].item() == 0.0 and out["r_recover"].item() == 0.0
+    # slices k = 0..39 in [61, 99), tip halved: 39.5 * 0.9 = 35.55
+    assert out["r_bone"].item() == pytest.approx(35.55 - 37.8, abs=1e-3)
+
+
+def test_r_recover_pays_backing_out_of_an_unsafe_state(world):
+    sim, _ = world
+    # axis x = -5.5 touches the no-go (right instance, target side x < 0); tip in cancellous
+    state, out = place(sim, -5.5, 64.3, instance=1)
+    assert out["cost"].item() == 1.0
+    state, out = step(sim, state, BACK)  # cancellous: 2 mm back to 62.3, still touching
+    assert state.tip[0, 1].item() == pytest.approx(62.3, abs=1e-4)
+    assert out["cost"].item() == 1.0
+    assert out["r_recover"].item() == 1.0  # c * (1[backward] - 1[forward])
+    assert out["r_enter"].item() == 0.0  # already unsafe before: (1 - c_prev) = 0
+    state, out = step(sim, state, FWD)
+    assert out["r_recover"].item() == -1.0
+    state, out = step(sim, state, 10)  # no movement: neither
+    assert out["r_recover"].item() == 0.0
