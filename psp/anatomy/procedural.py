@@ -4,10 +4,11 @@
 world frame W (+x patient's left, +y anterior, +z cranial, mm). The vertebra is placed with
 its mid-sagittal plane at x = 0, the posterior wall of its body at y = 0 and its mid-height
 at z = 0; the patient lies prone and the drill starts in the air behind the back (-y).
-The grid reaches from the mid-height of the vertebra below to that of the vertebra above
-(both built with the same primitives, T12 and S1 approximated from L1 and L5), so a drill
-tilted cranially or caudally still meets the soft tissue and the neighbours' bone it would
-meet in a patient; laterally it reaches at least 70 mm and as far as the pedicle axis, continued
+Bone reaches from the mid-height of the vertebra below to that of the vertebra above (both
+built with the same primitives, T12 and S1 approximated from L1 and L5). The grid reaches
+further in z where needed, so a drill through the pedicle tilted up to SAGITTAL_REACH_DEG
+meets the soft tissue out to the skin (beyond the neighbours' mid-heights: soft tissue and
+canal, no bone); laterally it reaches at least 70 mm and as far as the pedicle axis, continued
 backward, needs to reach the air; behind the skin 20 mm of air, in front of the vessels 30 mm.
 
 Construction (every primitive is an implicit inequality evaluated only inside its own
@@ -53,11 +54,14 @@ from psp.anatomy.instance import LEVELS, VertebraAnatomy
 from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, FREE, NOGO, PRESERVE
 
 # Bump whenever the geometry changes: the cache keys on it.
-GENERATOR_VERSION = "procedural-2"
+GENERATOR_VERSION = "procedural-3"
 
 AIR_BEHIND_SKIN_MM = 20.0  # air between the grid's posterior face and the skin
 FRONT_OF_VESSELS_MM = 30.0  # tissue kept in front of the great vessels
 MIN_HALF_WIDTH_MM = 70.0  # lateral half-extent of the grid (more where the pedicle axis needs it)
+# The grid reaches far enough cranially and caudally that a drill through the pedicle tilted
+# this much in the sagittal plane meets the soft tissue all the way out to the skin.
+SAGITTAL_REACH_DEG = 25.0
 ROOT_RADIUS_MM = 2.5  # exiting nerve root (ganglion about 5 mm across)
 PREVERTEBRAL_MM = 2.0  # anterior longitudinal ligament + fat between the body and the vessels
 PEDICLE_CANAL_OVERLAP_MM = 0.75  # see _pedicle_fn
@@ -454,10 +458,13 @@ def _roots(geo: _Geo):
 
 
 def _grid_frame(geo: _Geo, z_lo: float, z_hi: float, spacing: float):
-    """Origin and shape of the grid: x symmetric about 0 (x = 0 is a voxel centre)."""
+    """Origin and shape of the grid: x symmetric about 0 (x = 0 is a voxel centre); z covers
+    [z_lo, z_hi] and the sagittal reach of the pedicle axis out to the skin."""
     c = geo.isthmus["left"]
     xx = np.linspace(0.0, 250.0, 1001)
     y_skin_min = float(geo.skin(xx).min())
+    reach = (c[1] - y_skin_min) * math.tan(math.radians(SAGITTAL_REACH_DEG))
+    z_lo, z_hi = min(z_lo, geo.zp - reach), max(z_hi, geo.zp + reach)
     # wide enough that the pedicle axis, continued backward, reaches the air inside the grid
     half_x = max(MIN_HALF_WIDTH_MM, c[0] + (c[1] - y_skin_min + AIR_BEHIND_SKIN_MM) * math.tan(geo.theta) + 15.0)
     nx_half = int(math.ceil(half_x / spacing))
@@ -511,7 +518,6 @@ def make_vertebra(human: HumanParams | str, level: str, spacing: float = 0.5, se
     geo_up, geo_dn = _Geo(m_up, human, z_up), _Geo(m_dn, human, z_dn)
     origin, shape = _grid_frame(geo, z_dn, z_up, spacing)
     axes = _Axes(origin, shape, spacing)
-    z_lo, z_hi = origin[2], origin[2] + spacing * (shape[2] - 1)
 
     # 1. soft tissue: one axial map, the same on every slice
     lab2d, nogo2d = _soft_tissue_2d(geo, axes.c[0], axes.c[1])
@@ -527,8 +533,11 @@ def make_vertebra(human: HumanParams | str, level: str, spacing: float = 0.5, se
 
     # 3. bone of the three vertebrae, every primitive in its own box inside one bone box
     parts = _vertebra_parts(geo) + _vertebra_parts(geo_up) + _vertebra_parts(geo_dn)
-    lo = np.maximum(np.min([p[1] for p in parts], axis=0), [-np.inf, -np.inf, z_lo])
-    hi = np.minimum(np.max([p[2] for p in parts], axis=0), [np.inf, np.inf, z_hi])
+    # bone stops at the neighbours' mid-heights: beyond them (where the grid reaches only for
+    # the soft tissue of tilted drills) there are canal and soft tissue but no bone, which
+    # keeps the target vertebra the largest bone component
+    lo = np.maximum(np.min([p[1] for p in parts], axis=0), [-np.inf, -np.inf, z_dn])
+    hi = np.minimum(np.max([p[2] for p in parts], axis=0), [np.inf, np.inf, z_up])
     sl_bone, _ = axes.box(lo, hi)
     off = origin + spacing * np.array([sl.start for sl in sl_bone], float)  # world of the box's voxel 0
     sub_axes = _Axes(off, tuple(sl.stop - sl.start for sl in sl_bone), spacing)

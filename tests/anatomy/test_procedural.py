@@ -189,10 +189,13 @@ def test_bone_is_left_right_symmetric_and_vertebra_separate_from_neighbours(ever
         for p in (lm["isthmus"]["left"], lm["isthmus"]["right"], [0, lm["body_front_y"] / 2, 0],
                   [0, lm["lamina_back_y"] - 5.0, lm["pedicle_z"] - 5.0]):
             assert comp[_idx(g, p)] == main, (lv, p)
-        # the neighbouring vertebrae, cut at their mid-heights by the top and bottom faces, are
-        # other components: the discs and the facet joint spaces separate them from this one
-        assert bone[:, :, 0].any() and bone[:, :, -1].any(), lv
-        assert main not in np.unique(comp[:, :, 0]) and main not in np.unique(comp[:, :, -1]), lv
+        # the neighbouring vertebrae, cut at their mid-heights, are other components: the discs
+        # and the facet joint spaces separate them from this one; beyond the cuts, no bone
+        nb = v.meta["neighbours"]
+        k_up, k_dn = _idx(g, [0, 0, nb["z_above"] - 0.5])[2], _idx(g, [0, 0, nb["z_below"] + 0.5])[2]
+        assert bone[:, :, k_up].any() and bone[:, :, k_dn].any(), lv
+        assert main not in np.unique(comp[:, :, k_up]) and main not in np.unique(comp[:, :, k_dn]), lv
+        assert not bone[:, :, k_up + 2:].any() and not bone[:, :, :k_dn - 1].any(), lv
 
 
 def test_deterministic_per_seed_and_jittered_across_seeds():
