@@ -5,10 +5,12 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 from psp.anatomy import cache
-from psp.anatomy.humans import load_human
+from psp.anatomy.humans import HumanParams, load_human
 from psp.anatomy.instance import LEVELS
 from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, FREE, NOGO, PRESERVE
 from psp.anatomy.procedural import GENERATOR_VERSION, build_human_levels, make_vertebra
@@ -300,3 +302,24 @@ def test_build_human_levels(tmp_path, monkeypatch):
     assert [v.meta["cache"] for v in again] == ["hit", "hit"]
     nocache = build_human_levels("Jeduk", spacing=SP, levels=("L2",), cache=False)
     assert (nocache[0].grid.labels == out[0].grid.labels).all()
+
+
+@settings(max_examples=8, deadline=None)
+@given(sex=st.sampled_from(["male", "female"]), age=st.floats(18, 100), height=st.floats(1.45, 2.05),
+       bmi=st.floats(16, 45), level=st.sampled_from(LEVELS), seed=st.integers(0, 1000))
+def test_any_plausible_human_gives_a_sound_vertebra(sex, age, height, bmi, level, seed):
+    # the invariants hold for a user's own human too, not only for the five tuned ones
+    h = HumanParams(name="Any", sex=sex, age_years=age, height_m=height, mass_kg=bmi * height**2)
+    v = make_vertebra(h, level, SP, seed=seed)
+    lab = np.pad(v.grid.labels, 1, constant_values=AIR)
+    bone = _bone(lab)
+    can = lab == CANCELLOUS
+    assert can.any()
+    for ax in range(3):
+        for sh in (1, -1):
+            assert bone[np.roll(can, sh, axis=ax)].all()
+    comp, _ = ndimage.label(bone)
+    main = 1 + int(np.argmax(np.bincount(comp.ravel())[1:]))
+    for side in ("left", "right"):
+        assert comp[tuple(int(i) + 1 for i in v.grid.world_to_index(np.asarray(v.meta["landmarks"]["isthmus"][side])))] == main
+    assert (lab[:, 1, :] == AIR).all() and (lab == NOGO).any() and (lab == PRESERVE).any()
