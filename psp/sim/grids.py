@@ -18,15 +18,21 @@ from psp.anatomy.labels import AIR
 class GridBank:
     """Packed label grids (common isotropic spacing).
 
+    With ``pad`` > 0 every grid is stored inside a border of ``pad`` air voxels (shape and
+    origin then describe the padded box); lookups mean the same, but a voxel index clamped
+    into the padded box reads air whenever the point is outside the original grid, which
+    lets the simulator skip bounds tests.
+
     Attributes:
         flat: uint8[sum_g X_g*Y_g*Z_g] all labels, C-order per grid, grids back to back.
         offset: int64[G] start of grid g in ``flat``.
-        shape: int64[G, 3] (X, Y, Z) per grid.
-        origin: float32[G, 3] world mm of voxel (0, 0, 0)'s centre.
+        shape: int64[G, 3] (X, Y, Z) per grid (padded).
+        origin: float32[G, 3] world mm of voxel (0, 0, 0)'s centre (padded).
         spacing: voxel edge, mm.
+        pad: border width, voxels.
     """
 
-    def __init__(self, grids: Sequence[LabelGrid], device: torch.device | str = "cpu"):
+    def __init__(self, grids: Sequence[LabelGrid], device: torch.device | str = "cpu", pad: int = 0):
         if len(grids) == 0:
             raise ValueError("GridBank needs at least one label grid")
         spacings = {round(float(g.spacing), 9) for g in grids}
@@ -35,12 +41,17 @@ class GridBank:
                 f"all grids of one run must share a spacing, got {sorted(spacings)} mm; "
                 "resample them to one simulation spacing first"
             )
+        if pad < 0:
+            raise ValueError(f"pad must be >= 0 voxels, got {pad}")
         self.spacing = float(grids[0].spacing)
-        sizes = [int(np.prod(g.shape)) for g in grids]
-        self.flat = torch.from_numpy(np.concatenate([g.labels.ravel() for g in grids])).to(device)
+        self.pad = int(pad)
+        arrays = [np.pad(g.labels, pad, constant_values=AIR) if pad else g.labels for g in grids]
+        sizes = [int(a.size) for a in arrays]
+        self.flat = torch.from_numpy(np.concatenate([a.ravel() for a in arrays])).to(device)
         self.offset = torch.tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.int64, device=device)
-        self.shape = torch.tensor([g.shape for g in grids], dtype=torch.int64, device=device)
-        self.origin = torch.tensor(np.stack([g.origin for g in grids]), dtype=torch.float32, device=device)
+        self.shape = torch.tensor([a.shape for a in arrays], dtype=torch.int64, device=device)
+        self.origin = torch.tensor(np.stack([g.origin - pad * self.spacing for g in grids]), dtype=torch.float32,
+                                   device=device)
 
     @property
     def device(self) -> torch.device:

@@ -1,23 +1,25 @@
 """The cylinder pass: one extended cylinder per drill sampled against the packed labels.
 
-This is where nearly all simulator time goes, so it is a pure tensor function of one chunk
-of drills (eager, or ``torch.compile``-d by the simulator when ``SimConfig.compile``).
+Nearly all simulator time goes here, so these are pure tensor functions of one chunk of
+drills (run eagerly, or ``torch.compile``-d when ``SimConfig.compile``).
 
-Slices. Slice k (integer) sits k * h behind the tip (k < 0: ahead, for l_safe). A drill is
-sampled on a window of W consecutive slices k0 .. k0 + W - 1 chosen per drill so that every
-slice whose disk can touch a relevant voxel (no-go, bone, preserve) lies inside it; slices
-outside the window only see air or free tissue and count nothing, so the window changes no
-result. k0 and W are multiples of the number P of disk patterns: slice k uses pattern k mod P
-(the Vogel spiral rotated by k * 0.618 turns), so consecutive slices sample different points
-and a drill parallel to a grid axis does not alias, and the [W, C] sample block factorises as
-[W / P, P, C] (axis part + cross-section part) without ever building [N, W, C, 3].
+Slices. Slice k (an integer) sits k * h behind the tip; k < 0 lies ahead of it (for l_safe).
+Slice k uses disk pattern k mod P (the Vogel spiral turned by k * 0.618 turns), so that a
+drill parallel to a grid axis does not see the same sub-voxel positions on every slice. A
+block of slices starts at a multiple of P, so its [slices, C] samples factorise into an axis
+part [slices] plus a cross-section part [P, C] and [N, S, C, 3] is never built.
 
-Per slice the pass returns the number of no-go, bone and cancellous samples (the inputs of
-``psp.sim.measure``). It also updates the damage record (``psp.sim.damage``): every sample
-of a drill slice (k >= 0) that lies in a preserve voxel whose centre is inside the drill
-cylinder proposes that voxel; proposals whose record entry is 0 are new damage. Several
-samples may propose the same voxel, so new voxels are counted exactly by multiplicity: add 1
-per proposal (the entry becomes m), read m back, sum 1/m, then store 1.
+Labels. The grids are stored padded with one voxel of air on every side
+(``PaddedBank``); a sample's voxel index is clamped into the padded box, so a sample
+outside its grid reads air without any bounds test.
+
+Damage (``drill_pass``). A sample of a drill slice (k >= 0) that lies in a preserve voxel
+whose centre is inside the drill cylinder proposes that voxel. The record holds one bit per
+preserve voxel (ordinal o: byte o >> 3, bit o & 7). Proposals whose bit is 0 are new, but a
+voxel is usually proposed by several samples, so exactly one proposal per voxel is kept: the
+one with the smallest sample id, found with a scatter-amin of sample ids into a scratch row
+(``scratch``, shared by all chunks, kept at its fill value between calls). The winners set
+their bits (adding distinct powers of two to a byte whose bits were 0 = OR) and are counted.
 """
 
 from __future__ import annotations
@@ -26,92 +28,108 @@ import torch
 
 from psp.anatomy.labels import CANCELLOUS, CORTICAL, NOGO, PRESERVE
 
+SCRATCH_FILL = 2**31 - 1
 
-def cylinder_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, rows: torch.Tensor,
-                  tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
-                  to_b: torch.Tensor, radius: torch.Tensor, k0: torch.Tensor, shape: torch.Tensor,
-                  offset: torch.Tensor, disks: torch.Tensor, h: float, window: int,
-                  drill_length: float, num_preserve: int, damage: bool = True
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sample a window of slices of n cylinders.
 
-    Args:
-        flat: uint8[V] packed labels (``GridBank.flat``).  ordinal: int32[V] preserve ordinals
-            (P = sink for other voxels).  record: uint8[N_all * (P + 1)] all damage records, flat.
-        rows: int64[n] which record rows these drills own.
-        tip_v: float[n, 3] tip in voxel coordinates, plus 0.5 (so floor() rounds).
-        fx, fy, fz: float[n, 3] e_x, e_y, e_z in voxels per mm.
-        to_b: float[n, 3, 3] voxel offset -> B coordinates in mm (R^T diag(mm per voxel)).
-        radius: float[n] d / 2.  k0: int64[n] first slice of the window (multiple of P).
-        shape: int64[n, 3] grid shape.  offset: int64[n] start of the grid in ``flat``.
-        disks: float[P, C, 2] unit-disk patterns.  h: axial step (mm).  window: W (multiple of P).
-        drill_length: L (mm).  num_preserve: P (record row length - 1).
-        damage: update the record (False: counts only).
-    Returns:
-        (nogo, bone, cancellous) int32[n, W] per-slice counts, and new_damage int64[n]: preserve
-        voxels newly added to the record.
+def _sample(flat: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
+            radius: torch.Tensor, k_start: int, num: int, dims: torch.Tensor, offset: torch.Tensor,
+            disks: torch.Tensor, h: float, keep_coords: bool):
+    """Labels (uint8[n, num, C]) and flat indices (int32) of slices k_start .. k_start + num - 1.
+
+    tip_v: padded voxel coordinates of the tip + 0.5 (so floor rounds). dims: int[n, 3] padded
+    grid shape. Returns (lab, lin, tau[num], u[n, P, C], v[n, P, C], coords) where coords are the
+    unrounded coordinates s_a (float[n, num, C] each) when ``keep_coords``.
     """
     n = tip_v.shape[0]
     npat, C = disks.shape[0], disks.shape[1]
-    W = window
-    B = W // npat
+    nb = num // npat
     dev = tip_v.device
-    k = k0[:, None] + torch.arange(W, device=dev)[None, :]  # [n, W] slice index
-    tau = k.to(tip_v.dtype) * h  # mm behind the tip
-    # axis part of every sample, voxel coordinates: tip - tau e_x        [n, W, 3]
-    ax = tip_v[:, None, :] - tau[:, :, None] * fx[:, None, :]
+    tau = (k_start + torch.arange(num, device=dev, dtype=tip_v.dtype)) * h  # [num] mm behind the tip
     u = radius[:, None, None] * disks[None, :, :, 0]  # [n, P, C] mm along e_y
     v = radius[:, None, None] * disks[None, :, :, 1]
-    f = []
+    lin = None
+    coords = []
+    strides = (dims[:, 1] * dims[:, 2], dims[:, 2])
     for a in range(3):
+        ax = tip_v[:, a, None] - tau[None, :] * fx[:, a, None]  # [n, num]
         cr = u * fy[:, a, None, None] + v * fz[:, a, None, None]  # [n, P, C] voxels
-        s = ax[:, :, a].reshape(n, B, npat, 1) + cr[:, None, :, :]  # [n, B, P, C]
-        f.append(torch.floor(s).reshape(n, W, C))
-    inside = (f[0] >= 0) & (f[1] >= 0) & (f[2] >= 0)
-    inside &= f[0] < shape[:, 0, None, None].to(f[0].dtype)
-    inside &= f[1] < shape[:, 1, None, None].to(f[1].dtype)
-    inside &= f[2] < shape[:, 2, None, None].to(f[2].dtype)
-    ix, iy, iz = (t.to(torch.int64) for t in f)
-    lin = (ix * shape[:, 1, None, None] + iy) * shape[:, 2, None, None] + iz + offset[:, None, None]
-    lin = torch.where(inside, lin, torch.zeros_like(lin))
-    lab = flat[lin]
-    lab = torch.where(inside, lab, torch.zeros_like(lab))
+        s = (ax.view(n, nb, npat, 1) + cr[:, None]).view(n, num, C)
+        if keep_coords:
+            coords.append(s)
+        hi = (dims[:, a] - 1).to(s.dtype)[:, None, None]
+        i = torch.minimum(s.clamp(min=0.0), hi).to(torch.int32)
+        if a < 2:
+            i = i * strides[a].to(torch.int32)[:, None, None]
+        lin = i if lin is None else lin + i
+    lin = lin + offset.to(torch.int32)[:, None, None]
+    return flat[lin], lin, tau, u, v, coords
+
+
+def ahead_pass(flat: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
+               radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor, disks: torch.Tensor,
+               h: float, k_start: int, num: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-slice (no-go, bone) counts, int32[n, num], of the slices ahead of the tip."""
+    lab, _, _, _, _, _ = _sample(flat, tip_v, fx, fy, fz, radius, k_start, num, dims, offset, disks, h, False)
+    nogo = (lab == NOGO).sum(-1, dtype=torch.int32)
+    bone = ((lab == CORTICAL) | (lab == CANCELLOUS)).sum(-1, dtype=torch.int32)
+    return nogo, bone
+
+
+def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, scratch: torch.Tensor,
+               rows: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
+               to_b: torch.Tensor, radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor,
+               disks: torch.Tensor, h: float, num: int, drill_length: float, num_preserve: int,
+               damage: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The drill's own slices 0 .. num - 1: counts and damage.
+
+    Args:
+        flat: uint8[V] padded labels.  ordinal: int32[V] preserve ordinal (num_preserve = none).
+        record: uint8[N_all * R] all damage records flat, R = bytes per drill.
+        scratch: int32[n_max * (num_preserve + 1)] filled with SCRATCH_FILL.
+        rows: int64[n] record rows of these drills.
+        tip_v: float[n, 3] padded voxel coordinates of the tip + 0.5.
+        fx, fy, fz: float[n, 3] e_x, e_y, e_z in voxels per mm.
+        to_b: float[n, 3, 3] voxel offset -> B frame, mm.
+        radius: float[n].  dims: int64[n, 3] padded shapes.  offset: int64[n].
+        disks: float[P, C, 2].  h: mm.  num: slices (multiple of P).  drill_length: L.
+    Returns:
+        (nogo, bone, cancellous) int32[n, num] and new damage voxels int64[n].
+    """
+    lab, lin, tau, u, v, s = _sample(flat, tip_v, fx, fy, fz, radius, 0, num, dims, offset, disks, h, damage)
     nogo = (lab == NOGO).sum(-1, dtype=torch.int32)
     bone = ((lab == CORTICAL) | (lab == CANCELLOUS)).sum(-1, dtype=torch.int32)
     can = (lab == CANCELLOUS).sum(-1, dtype=torch.int32)
-    new_damage = torch.zeros(n, dtype=torch.int64, device=dev)
+    n, dev = tip_v.shape[0], tip_v.device
     if not damage:
-        return nogo, bone, can, new_damage
-
-    pres = (lab == PRESERVE) & (k >= 0)[:, :, None]
-    # centre of the sample's voxel in B: sample (-tau, r u, r v) + to_b @ (centre - sample) [voxels]
-    # centre - sample = floor(s) - (s - 0.5)  per axis
-    qx = -tau[:, :, None].expand(n, W, C)
-    qy = u[:, None, :, :].expand(n, B, npat, C).reshape(n, W, C)
-    qz = v[:, None, :, :].expand(n, B, npat, C).reshape(n, W, C)
+        return nogo, bone, can, torch.zeros(n, dtype=torch.int64, device=dev)
+    npat, C = disks.shape[0], disks.shape[1]
+    nb = num // npat
+    # the sample's voxel centre in B: (-tau, r u, r v) + to_b @ (centre - sample) [voxels], with
+    # centre - sample = floor(s) - (s - 0.5) per axis
+    qx = -tau[None, :, None]
+    qy = u[:, None].expand(n, nb, npat, C).reshape(n, num, C)
+    qz = v[:, None].expand(n, nb, npat, C).reshape(n, num, C)
     for a in range(3):
-        cr = u * fy[:, a, None, None] + v * fz[:, a, None, None]
-        s = ax[:, :, a].reshape(n, B, npat, 1) + cr[:, None, :, :]
-        d = (f[a].reshape(n, B, npat, C) - s + 0.5).reshape(n, W, C)  # voxel centre - sample, voxels
-        qx = qx + to_b[:, 0, a, None, None] * d
-        qy = qy + to_b[:, 1, a, None, None] * d
-        qz = qz + to_b[:, 2, a, None, None] * d
+        dlt = torch.floor(s[a]) - s[a] + 0.5
+        qx = qx + to_b[:, 0, a, None, None] * dlt
+        qy = qy + to_b[:, 1, a, None, None] * dlt
+        qz = qz + to_b[:, 2, a, None, None] * dlt
     r2 = (radius * radius)[:, None, None]
-    centre_in = (qx <= 0) & (qx >= -drill_length) & (qy * qy + qz * qz <= r2)
-    cand = pres & centre_in
-    p1 = num_preserve + 1
-    base = (rows * p1)[:, None, None]
-    ordv = ordinal[lin].to(torch.int64)
-    idx = base + torch.where(cand, ordv, torch.full_like(ordv, num_preserve))
-    old = record[idx]
+    cand = (lab == PRESERVE) & (qx <= 0) & (qx >= -drill_length) & (qy * qy + qz * qz <= r2)
+    o = torch.where(cand, ordinal[lin], torch.full_like(lin, num_preserve)).to(torch.int64)  # [n, num, C]
+    bytes_per = (num_preserve + 8) // 8
+    byte = (rows * bytes_per)[:, None, None] + (o >> 3)
+    bit = (o & 7).to(torch.uint8)
+    old = (record[byte] >> bit) & 1
     new = cand & (old == 0)
-    sink = base + num_preserve
-    idx = torch.where(new, idx, sink).flatten()
-    one = torch.ones((), dtype=record.dtype, device=dev)
-    record.index_put_((idx,), one.expand(idx.shape[0]), accumulate=True)  # entry = multiplicity m
-    m = record[idx].view(n, -1).to(torch.float32)
-    newf = new.view(n, -1)
-    new_damage = torch.where(newf, 1.0 / m.clamp(min=1.0), torch.zeros_like(m)).sum(-1).round().to(torch.int64)
-    record.index_put_((idx,), one.expand(idx.shape[0]))  # store 1 (and junk in the sinks)
-    record.index_put_(((rows * p1 + num_preserve),), torch.zeros((), dtype=record.dtype, device=dev).expand(n))
-    return nogo, bone, can, new_damage
+    # one winner per (drill, voxel): smallest sample id
+    p1 = num_preserve + 1
+    slot = (torch.arange(n, device=dev) * p1)[:, None, None] + torch.where(new, o, torch.full_like(o, num_preserve))
+    sid = torch.arange(num * C, device=dev, dtype=torch.int32).view(1, num, C).expand(n, num, C)
+    slot_f, sid_f = slot.reshape(-1), sid.reshape(-1)
+    scratch.scatter_reduce_(0, slot_f, sid_f, reduce="amin")
+    win = new & (scratch[slot_f].view(n, num, C) == sid)
+    scratch.index_fill_(0, slot_f, SCRATCH_FILL)
+    add = torch.where(win, torch.ones_like(bit) << bit, torch.zeros_like(bit))
+    record.index_put_((byte.reshape(-1),), add.reshape(-1), accumulate=True)
+    return nogo, bone, can, win.sum(dim=(1, 2), dtype=torch.int64)

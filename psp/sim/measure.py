@@ -32,22 +32,31 @@ def slice_counts(labels: torch.Tensor) -> dict[str, torch.Tensor]:
 
 
 # ---------------------------------------------------------------- rules on counts
+# ``num_disk`` (C, samples per slice) is an int, or an int64[N] tensor when drills use different
+# disk sizes.
+def _per_drill(num_disk, counts: torch.Tensor):
+    """C shaped to divide counts [N, ...] (a tensor [N] gets trailing singleton dims)."""
+    if isinstance(num_disk, torch.Tensor):
+        return num_disk.view(-1, *([1] * (counts.dim() - 1))).to(torch.float32)
+    return num_disk
+
+
 def touches_nogo_counts(nogo: torch.Tensor) -> torch.Tensor:
     """bool[N]: any no-go sample in any slice. nogo: int[N, S]."""
     return (nogo > 0).any(dim=1)
 
 
-def tip_left_bone(bone_tip: torch.Tensor, num_disk: int, tip_exit_fraction: float = 0.0) -> torch.Tensor:
+def tip_left_bone(bone_tip: torch.Tensor, num_disk: int | torch.Tensor, tip_exit_fraction: float = 0.0) -> torch.Tensor:
     """bool[...]: the tip slice's bone fraction (bone samples / C) is <= tip_exit_fraction."""
-    return bone_tip.float() / num_disk <= tip_exit_fraction
+    return bone_tip.float() / _per_drill(num_disk, bone_tip) <= tip_exit_fraction
 
 
-def broke_through_counts(bone: torch.Tensor, num_disk: int, tip_exit_fraction: float = 0.0) -> torch.Tensor:
+def broke_through_counts(bone: torch.Tensor, num_disk: int | torch.Tensor, tip_exit_fraction: float = 0.0) -> torch.Tensor:
     """bool[N]: some shaft slice (1..S-1) holds bone while the tip slice (0) has left bone."""
     return (bone[:, 1:] > 0).any(dim=1) & tip_left_bone(bone[:, 0], num_disk, tip_exit_fraction)
 
 
-def is_safe_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int,
+def is_safe_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int | torch.Tensor,
                    tip_exit_fraction: float = 0.0) -> torch.Tensor:
     """bool[N]: safe = not (no-go contact or breakthrough). nogo, bone: int[N, S]."""
     return ~(touches_nogo_counts(nogo) | broke_through_counts(bone, num_disk, tip_exit_fraction))
@@ -65,12 +74,12 @@ def _trapezoid(frac: torch.Tensor, axial_step: float) -> torch.Tensor:
     return axial_step * total
 
 
-def cancellous_length_counts(cancellous: torch.Tensor, num_disk: int, axial_step: float) -> torch.Tensor:
+def cancellous_length_counts(cancellous: torch.Tensor, num_disk: int | torch.Tensor, axial_step: float) -> torch.Tensor:
     """float[N] mm: b = |V_drill ∩ V_can| / (pi d^2 / 4), trapezoid rule over the slices' cancellous fractions."""
-    return _trapezoid(cancellous.float() / num_disk, axial_step)
+    return _trapezoid(cancellous.float() / _per_drill(num_disk, cancellous), axial_step)
 
 
-def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int, num_ahead: int,
+def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int | torch.Tensor, num_ahead: int,
                          num_back: int, axial_step: float, l_max: float,
                          tip_exit_fraction: float = 0.0) -> torch.Tensor:
     """l_safe (SPEC 5) from one extended cylinder: slices k = -K..S-1 (index j = k + K).

@@ -9,13 +9,16 @@
 ``out`` is a dict of per-drill tensors (see ``Simulator.step``). All grids are packed once in
 a ``GridBank`` (two sides of a vertebra share one grid); drills refer to them by index. Every
 random number comes from the generator passed in, so a seed fixes a rollout; nothing inside
-``step`` or ``reset`` synchronises with the host, and the same code runs on CPU and CUDA.
+``step`` synchronises with the host (``reset`` does once, to group drills by disk size), and
+the same code runs on CPU and CUDA.
 
 The expensive part is the cylinder: one extended cylinder per drill, slices from l_max ahead
-of the tip to L behind it (axial step h), each with C cross-section points. Per slice we keep
-the counts of no-go, bone and cancellous samples; safety, penetration and l_safe are read off
-those counts with ``psp.sim.measure`` (the planner's rules), and the drill's own slices also
-mark damaged preserve voxels in the damage record.
+of the tip to L behind it (axial step h), each with C cross-section points
+(``psp.sim.kernel``). Per slice we keep the counts of no-go, bone and cancellous samples;
+safety, penetration and l_safe are read off those counts with ``psp.sim.measure`` (the
+planner's rules), and the drill's own slices also mark damaged preserve voxels in the
+bit-packed damage record. C grows with d^2, so drills are processed in groups of similar
+disk size (``disk_classes``), each with its own C.
 """
 
 from __future__ import annotations
@@ -27,14 +30,14 @@ import numpy as np
 import torch
 
 from psp.anatomy.instance import Instance
-from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, NOGO, PRESERVE
+from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, PRESERVE
 from psp.sim import measure
 from psp.sim.config import SimConfig
 from psp.sim.cylinder import disk_pattern, disk_size
-from psp.sim.damage import damage_mm, preserve_ordinals
+from psp.sim.damage import damage_mm, record_bytes
 from psp.sim.frames import frame_from_direction
 from psp.sim.grids import GridBank
-from psp.sim.kernel import cylinder_pass
+from psp.sim.kernel import SCRATCH_FILL, ahead_pass, drill_pass
 from psp.sim.motion import (
     BACKWARD,
     FORWARD,
@@ -49,11 +52,31 @@ from psp.sim.sampler import InstanceSampler
 from psp.sim.state import SimState, where_state
 
 _GOLDEN_TURN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...: pattern p is the disk turned by p * 0.618 turns
+_CLASS_TOLERANCE = 0.2  # a disk class serves instances needing down to 80 % of its sample count
 
 OUTPUT_KEYS: tuple[str, ...] = (
     "reward", "r_bone", "r_dam", "r_enter", "r_recover", "cost", "safe", "safe_distance",
     "penetration_mm", "damage_mm", "tip_region", "tip_label", "on_target_side", "truncated", "step",
 )
+
+
+def disk_classes(sizes: Sequence[int], tolerance: float = _CLASS_TOLERANCE) -> tuple[list[int], list[int]]:
+    """Group per-instance disk sizes into a few classes.
+
+    Largest first: a class takes every size >= (1 - tolerance) * its largest member and uses
+    that largest size (so every drill is at least as densely sampled as its own C asks).
+    Returns (class sample counts, class index of each size).
+    """
+    order = sorted(set(int(c) for c in sizes), reverse=True)
+    classes: list[int] = []
+    of: dict[int, int] = {}
+    for c in order:
+        if classes and c >= (1.0 - tolerance) * classes[-1]:
+            of[c] = len(classes) - 1
+        else:
+            classes.append(c)
+            of[c] = len(classes) - 1
+    return classes, [of[int(c)] for c in sizes]
 
 
 class Simulator:
@@ -82,9 +105,11 @@ class Simulator:
         self.sampler = sampler if sampler is not None else InstanceSampler(num_instances=len(self.instances))
         if self.sampler.num_instances != len(self.instances):
             raise ValueError(f"sampler has {self.sampler.num_instances} weights for {len(self.instances)} instances")
+        if self.sampler.scale_range is not None and self.sampler.scale_range[1] > cfg.max_scale:
+            raise ValueError(f"sampler scale_range {self.sampler.scale_range} exceeds max_scale={cfg.max_scale}")
         self.device = torch.device(device)
 
-        # --- grids, deduplicated by identity ---
+        # --- grids, deduplicated by identity, padded with one voxel of air ---
         grids, grid_of = [], []
         for inst in self.instances:
             for gi, g in enumerate(grids):
@@ -95,7 +120,7 @@ class Simulator:
                 grids.append(inst.grid)
                 grid_of.append(len(grids) - 1)
         self.grids = grids
-        self.bank = GridBank(grids)
+        self.bank = GridBank(grids, pad=1)
         s = self.bank.spacing
         self.spacing = s
         d = np.array([inst.gs.d_mm for inst in self.instances], dtype=np.float64)
@@ -106,17 +131,37 @@ class Simulator:
         self.h = float(cfg.axial_step) if cfg.axial_step is not None else cfg.axial_step_ratio * s
         self.num_back = int(math.floor(cfg.drill_length / self.h + 1e-9)) + 1  # S: slices 0..S-1 behind the tip
         self.num_ahead = int(math.ceil(cfg.l_max / self.h - 1e-9))  # K: slices -K..-1 ahead
-        # one disk size for all drills, dense enough for the widest one
-        self.num_disk = disk_size(float(d.max()), s, cfg.disk_density)
         P = cfg.disk_patterns
         self.num_patterns = P
-        self._k_lo = -P * math.ceil(self.num_ahead / P)  # first slice of the aligned range
-        self._k_hi = P * math.ceil(self.num_back / P)  # one past its last slice
+        self._ahead_p = P * math.ceil(self.num_ahead / P)  # slices computed ahead (multiple of P)
+        self._back_p = P * math.ceil(self.num_back / P)  # slices computed behind
+        sizes = [disk_size(float(di), s, cfg.disk_density) for di in d]
+        self.class_disk, class_of = disk_classes(sizes)
+        self.num_disk = max(self.class_disk)
+        self._class_of = torch.tensor(class_of, dtype=torch.int64)
+        self._class_c = torch.tensor(self.class_disk, dtype=torch.int64)
+        self._disks = []
+        for c in self.class_disk:
+            base = disk_pattern(c, dtype=torch.float64)
+            pats = []
+            for p in range(P):
+                a = 2.0 * math.pi * p * _GOLDEN_TURN
+                rot2 = torch.tensor([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]], dtype=torch.float64)
+                pats.append(base @ rot2)
+            self._disks.append(torch.stack(pats).float())  # [P, C, 2]
 
         # --- per-grid tables ---
-        ordinal, self.num_preserve = preserve_ordinals(grids)
+        pad_labels = [np.pad(g.labels, 1, constant_values=AIR) for g in grids]
+        counts = [int((lab == PRESERVE).sum()) for lab in pad_labels]
+        self.num_preserve = max(counts) if counts else 0
+        ordinal = np.full(int(self.bank.flat.numel()), self.num_preserve, dtype=np.int32)
+        offs = self.bank.offset.tolist()
+        for gi, lab in enumerate(pad_labels):
+            m = np.flatnonzero(lab.ravel() == PRESERVE)
+            ordinal[offs[gi] + m] = np.arange(len(m), dtype=np.int32)
         self._ordinal = torch.from_numpy(ordinal)
-        centers, skin, skin_offset, surf, boxes = [], [], [0], [], []
+        self.record_bytes = record_bytes(self.num_preserve)
+        centers, skin, skin_offset, surf = [], [], [0], []
         for g in grids:
             lab = g.labels
             bone = (lab == CORTICAL) | (lab == CANCELLOUS)
@@ -125,9 +170,6 @@ class Simulator:
                 centers.append(g.index_to_world((idx.min(0) + idx.max(0)) / 2.0))
             else:
                 centers.append(g.index_to_world((np.array(g.shape) - 1) / 2.0))
-            # voxels that can change a count or the damage: preserve, bone, no-go
-            rel = np.argwhere((lab == PRESERVE) | bone | (lab == NOGO))
-            boxes.append(np.stack([rel.min(0), rel.max(0)]) if len(rel) else np.zeros((2, 3), np.int64))
             body = lab != AIR
             first = np.where(body.any(axis=1), body.argmax(axis=1), g.shape[1] - 1)  # [X, Z]
             # skin surface: outer face of the first non-air voxel of each column, world y
@@ -135,12 +177,8 @@ class Simulator:
             skin_offset.append(skin_offset[-1] + first.size)
             surf.append(dorsal_surface(g, cfg.surface_stride))
         self._center = torch.tensor(np.stack(centers), dtype=torch.float32)
-        self._box = torch.tensor(np.stack(boxes), dtype=torch.float32)  # [G, 2, 3] voxel index bounds
-        # window: enough aligned slices to cover the longest chord of any relevant box, grown by
-        # the widest drill radius and one voxel on every side, at the largest scale
-        ext = (np.stack(boxes)[:, 1] - np.stack(boxes)[:, 0] + 1) * s + 2 * (d.max() / 2 * cfg.max_scale + 2 * s)
-        chord = float(np.linalg.norm(ext * cfg.max_scale, axis=1).max())
-        self.window = min(self._k_hi - self._k_lo, P * (math.ceil(chord / self.h / P) + 2))
+        self._grid_shape = torch.tensor([g.shape for g in grids], dtype=torch.int64)
+        self._grid_origin = torch.tensor(np.stack([g.origin for g in grids]), dtype=torch.float32)
         self._skin = torch.tensor(np.concatenate(skin), dtype=torch.float32)
         self._skin_offset = torch.tensor(skin_offset[:-1], dtype=torch.int64)
         m = max(1, max(len(p) for p in surf))
@@ -148,9 +186,6 @@ class Simulator:
         for gi, p in enumerate(surf):
             pts[gi, : len(p)] = p
         self._surface = torch.from_numpy(pts)
-        if self.sampler.scale_range is not None and self.sampler.scale_range[1] > cfg.max_scale:
-            raise ValueError(f"sampler scale_range {self.sampler.scale_range} exceeds max_scale={cfg.max_scale}; "
-                             "raise SimConfig.max_scale")
 
         # --- per-instance tables ---
         self._grid_of = torch.tensor(grid_of, dtype=torch.int64)
@@ -164,22 +199,20 @@ class Simulator:
         self._scale_tab = torch.tensor(cfg.motion_scale, dtype=torch.float32)
         self._noise_tab = torch.tensor(cfg.motion_noise, dtype=torch.float32)
         self._region_of_label = torch.tensor(LABEL_TO_REGION, dtype=torch.int64)
-        base = disk_pattern(self.num_disk, dtype=torch.float64)
-        pats = []
-        for p in range(P):
-            a = 2.0 * math.pi * p * _GOLDEN_TURN
-            rot2 = torch.tensor([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]], dtype=torch.float64)
-            pats.append(base @ rot2)
-        self._disks = torch.stack(pats).float()  # [P, C, 2]
         self._weights = torch.tensor(cfg.reward_weights, dtype=torch.float32)
         self.cells = DrillCells(cfg.obs_shape, cfg.obs_cell, cfg.obs_center, cfg.drill_length) if cfg.observation else None
-        self._pass = torch.compile(cylinder_pass, dynamic=False) if cfg.compile else cylinder_pass
+        if cfg.compile:
+            self._ahead_fn = torch.compile(ahead_pass, dynamic=False)
+            self._drill_fn = torch.compile(drill_pass, dynamic=False)
+        else:
+            self._ahead_fn, self._drill_fn = ahead_pass, drill_pass
+        self._scratch = torch.empty(0, dtype=torch.int32)
         self.to(self.device)
 
     # ------------------------------------------------------------------ plumbing
-    _TENSORS = ("_ordinal", "_center", "_box", "_skin", "_skin_offset", "_surface",
+    _TENSORS = ("_ordinal", "_center", "_grid_shape", "_grid_origin", "_skin", "_skin_offset", "_surface",
                 "_grid_of", "_diameter", "_entry", "_midline", "_side", "_actions", "_scale_tab",
-                "_noise_tab", "_region_of_label", "_disks", "_weights")
+                "_noise_tab", "_region_of_label", "_weights", "_class_of", "_class_c")
 
     def to(self, device: torch.device | str) -> Simulator:
         """Move every table (grids included) to ``device``; states move with ``SimState.to``."""
@@ -187,6 +220,8 @@ class Simulator:
         self.bank.to(self.device)
         for name in self._TENSORS:
             setattr(self, name, getattr(self, name).to(self.device))
+        self._disks = [t.to(self.device) for t in self._disks]
+        self._scratch = self._scratch.to(self.device)
         if self.cells is not None:
             self.cells.to(self.device)
         return self
@@ -200,12 +235,21 @@ class Simulator:
         return self.config.obs_shape if self.config.observation else None
 
     def state_bytes_per_drill(self) -> int:
-        """Bytes of state per drill (damage record and surface points included)."""
-        return (3 + 9 + 1 + 3 + 5) * 4 + 5 * 8 + (self.num_preserve + 1) + self._surface.shape[1] * 12
+        """Bytes of state per drill: pose and scalars, the damage record, the episode's surface points."""
+        return (3 + 9 + 1 + 3 + 5) * 4 + 5 * 8 + self.record_bytes + self._surface.shape[1] * 12
+
+    def damaged_voxels(self, state: SimState, n: int) -> np.ndarray:
+        """Flat C-order indices (in its own, unpadded grid) of drill n's damaged voxels (tests, plots)."""
+        g = int(state.grid[n])
+        bits = np.unpackbits(state.record[n].cpu().numpy(), bitorder="little")[: self.num_preserve]
+        lab = np.pad(self.grids[g].labels, 1, constant_values=AIR)
+        padded = np.flatnonzero(lab.ravel() == PRESERVE)[np.flatnonzero(bits[: int((lab == PRESERVE).sum())])]
+        idx = np.stack(np.unravel_index(padded, lab.shape), axis=-1) - 1
+        return np.ravel_multi_index(idx.T, self.grids[g].shape)
 
     # ------------------------------------------------------------------ geometry
     def _voxel_map(self, grid: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Affine world -> voxel map per drill: v = b + a * x (elementwise).
+        """Affine world -> (padded) voxel map per drill: v = b + a * x (elementwise).
 
         With scale k about the vertebra centre c: anatomy point c + (x - c) / k, voxel
         (anatomy - origin) / s, so a = 1 / (s k), b = (c - origin) / s - c * a. float[N, 3] each.
@@ -219,87 +263,61 @@ class Simulator:
         """uint8[N]: label of the voxel containing world point x[n] (AIR outside)."""
         return self.bank.lookup_voxel(grid, (b + a * x)[:, None, :])[:, 0]
 
-    def _window_start(self, tip_v: torch.Tensor, fx: torch.Tensor, radius: torch.Tensor, a: torch.Tensor,
-                      grid: torch.Tensor) -> torch.Tensor:
-        """int64[N]: first slice of each drill's window (a multiple of P).
-
-        The axis point of slice k is tip_v - k h fx (voxels). Its disk can touch the relevant
-        box only while the axis point is inside the box grown by r (in voxels) + 1 per axis:
-        slab-clip the line against that box for the tick range tau = k h, then align.
-        """
-        box = self._box[grid]
-        pad = radius[:, None] * a + 1.0  # [n, 3] voxels
-        lo = box[:, 0] - pad - 0.5  # tip_v carries +0.5
-        hi = box[:, 1] + pad + 0.5
-        # tip_v - tau fx in [lo, hi]  <=>  tau in [(tip_v - hi) / fx, (tip_v - lo) / fx] (fx > 0)
-        safe_fx = torch.where(fx.abs() < 1e-9, torch.full_like(fx, 1e-9), fx)
-        t1 = (tip_v - hi) / safe_fx
-        t2 = (tip_v - lo) / safe_fx
-        tmin = torch.minimum(t1, t2)
-        tmax = torch.maximum(t1, t2)
-        # an axis the line is parallel to: all tau when inside the slab, none when outside
-        par = fx.abs() < 1e-9
-        inside = (tip_v >= lo) & (tip_v <= hi)
-        big = torch.full_like(tmin, 1e9)
-        tmin = torch.where(par, torch.where(inside, -big, big), tmin)
-        tmax = torch.where(par, torch.where(inside, big, -big), tmax)
-        enter = tmin.max(dim=1).values
-        k_enter = torch.floor(enter / self.h).clamp(self._k_lo, self._k_hi).to(torch.int64)
-        P = self.num_patterns
-        k0 = torch.div(k_enter, P, rounding_mode="floor") * P
-        return k0.clamp(self._k_lo, self._k_hi - self.window)
+    def _groups(self, instance: torch.Tensor) -> tuple[tuple[int, torch.Tensor], ...]:
+        """Drills grouped by disk class: ((class, int64 indices), ...). Synchronises (reset only)."""
+        cls = self._class_of[instance]
+        return tuple((c, torch.nonzero(cls == c).flatten()) for c in range(len(self.class_disk)))
 
     def _cylinder(self, tip: torch.Tensor, rot: torch.Tensor, radius: torch.Tensor, grid: torch.Tensor,
-                  scale: torch.Tensor, record: torch.Tensor | None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Sample the extended cylinder (slices -K..S-1) of every drill.
+                  scale: torch.Tensor, record: torch.Tensor, groups) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Sample the extended cylinder of every drill.
 
-        Returns (counts, new_damage): per-slice counts int32[N, K+S] ("nogo", "bone",
-        "cancellous") and int64[N] preserve voxels newly marked in ``record`` (0 if None).
+        Returns (counts, new_damage): per-slice counts int32[N, K+S] ("nogo", "bone") and
+        int32[N, S] ("cancellous"), and int64[N] preserve voxels newly marked in ``record``.
         """
         n, dev = tip.shape[0], tip.device
         a, b = self._voxel_map(grid, scale)
         tip_v = b + a * tip + 0.5
         fx, fy, fz = rot[..., 0] * a, rot[..., 1] * a, rot[..., 2] * a
-        # voxel offset -> B (mm): q = R^T diag(1 / a) dv
-        to_b = rot.transpose(1, 2) / a[:, None, :]
-        k0 = self._window_start(tip_v, fx, radius, a, grid)
-        shape = self.bank.shape[grid]
+        to_b = rot.transpose(1, 2) / a[:, None, :]  # voxel offset -> B (mm): R^T diag(1 / a)
+        dims = self.bank.shape[grid]
         offset = self.bank.offset[grid]
-        W = self.window
-        counts = {name: torch.empty(n, W, dtype=torch.int32, device=dev) for name in ("nogo", "bone", "cancellous")}
+        KA, SB = self._ahead_p, self._back_p
+        nogo = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
+        bone = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
+        can = torch.zeros(n, SB, dtype=torch.int32, device=dev)
         new_damage = torch.zeros(n, dtype=torch.int64, device=dev)
-        dummy = torch.zeros(1, dtype=torch.uint8, device=dev)
-        rec_flat = record.view(-1) if record is not None else dummy
-        fn = self._pass
         ch = self.config.chunk
-        for i in range(0, n, ch):
-            sl = slice(i, min(n, i + ch))
-            rows = torch.arange(sl.start, sl.stop, device=dev)
-            nogo, bone, can, nd = fn(self.bank.flat, self._ordinal, rec_flat, rows, tip_v[sl], fx[sl], fy[sl],
-                                     fz[sl], to_b[sl], radius[sl], k0[sl], shape[sl], offset[sl], self._disks,
-                                     self.h, W, self.config.drill_length, self.num_preserve, record is not None)
-            counts["nogo"][sl], counts["bone"][sl], counts["cancellous"][sl] = nogo, bone, can
-            new_damage[sl] = nd
-        # window -> full slice range -K..S-1
+        need = ch * (self.num_preserve + 1)
+        if self._scratch.numel() < need:
+            self._scratch = torch.full((need,), SCRATCH_FILL, dtype=torch.int32, device=dev)
+        rec_flat = record.view(-1)
+        for c, idx in groups:
+            disks = self._disks[c]
+            for rows in idx.split(ch):
+                args = (tip_v[rows], fx[rows], fy[rows], fz[rows])
+                r, dm, off = radius[rows], dims[rows], offset[rows]
+                na, ba = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA)
+                nd, bd, cd, dd = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch, rows, *args,
+                                                to_b[rows], r, dm, off, disks, self.h, SB,
+                                                self.config.drill_length, self.num_preserve)
+                nogo.index_copy_(0, rows, torch.cat([na, nd], dim=1))
+                bone.index_copy_(0, rows, torch.cat([ba, bd], dim=1))
+                can.index_copy_(0, rows, cd)
+                new_damage.index_copy_(0, rows, dd)
         K, S = self.num_ahead, self.num_back
-        J = self._k_hi - self._k_lo
-        col = (k0 - self._k_lo)[:, None] + torch.arange(W, device=dev)[None, :]
-        full = {}
-        for name, v in counts.items():
-            f = torch.zeros(n, J, dtype=torch.int32, device=dev).scatter_(1, col, v)
-            full[name] = f[:, -self._k_lo - K: -self._k_lo + S]
-        return full, new_damage
+        return {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S]}, new_damage
 
-    def _measure(self, tip, rot, diameter, grid, scale, record):
+    def _measure(self, tip, rot, diameter, grid, scale, instance, record, groups):
         """Everything read off one pose: safe bool[N], penetration float[N] (mm), l_safe float[N]
         (mm), tip label uint8[N], preserve voxels newly damaged int64[N]."""
-        radius = 0.5 * diameter
-        cnt, new_damage = self._cylinder(tip, rot, radius, grid, scale, record)
-        K, S, C = self.num_ahead, self.num_back, self.num_disk
-        nogo, bone, can = cnt["nogo"], cnt["bone"], cnt["cancellous"]
+        cnt, new_damage = self._cylinder(tip, rot, 0.5 * diameter, grid, scale, record, groups)
+        K, S = self.num_ahead, self.num_back
+        C = self._class_c[self._class_of[instance]]  # samples per slice of each drill
+        nogo, bone = cnt["nogo"], cnt["bone"]
         tef = self.config.tip_exit_fraction
         safe = measure.is_safe_counts(nogo[:, K:], bone[:, K:], C, tef)
-        penetration = measure.cancellous_length_counts(can[:, K:], C, self.h)
+        penetration = measure.cancellous_length_counts(cnt["cancellous"], C, self.h)
         l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef)
         a, b = self._voxel_map(grid, scale)
         tip_label = self._label_at(grid, a, b, tip)
@@ -327,7 +345,7 @@ class Simulator:
             diameter=torch.ones(n, device=dev), instance=zi.clone(), grid=zi.clone(),
             scale=torch.ones(n, 3, device=dev), step=zi.clone(), region=zi.clone(), penetration=z.clone(),
             damage=z.clone(), damage_voxels=zi.clone(), cost=z.clone(), bone_sum=z.clone(),
-            record=torch.zeros(n, self.num_preserve + 1, dtype=torch.uint8, device=dev),
+            record=torch.zeros(n, self.record_bytes, dtype=torch.uint8, device=dev),
             surface=torch.full((n, self._surface.shape[1], 3), FAR, device=dev),
         )
         return self.reset(state, torch.ones(n, dtype=torch.bool, device=dev), generator, instance, scale, tip, rot)
@@ -397,8 +415,9 @@ class Simulator:
         new = where_state(mask, fresh, state)  # keeps ``record`` itself (cleared in place above)
         # the start pose's own measurements: b_0, m_0 (V_dam_0 = V_drill_0 ∩ V_pres), c_0
         # (drills not being reset re-visit their current cylinder: no new voxels)
+        new.groups = self._groups(new.instance)
         safe, pen, l_safe, tip_label, new_vox = self._measure(new.tip, new.rot, new.diameter, new.grid, new.scale,
-                                                              record)
+                                                              new.instance, record, new.groups)
         new.damage_voxels = new.damage_voxels + new_vox
         dam = damage_mm(new.damage_voxels, self._voxel_volume(new.scale), new.diameter)
         cost = (~safe).float()
@@ -450,8 +469,9 @@ class Simulator:
             unit_noise = draw_unit_noise(n, generator, device=dev)
         delta = motion_delta(action, state.region, unit_noise, self._scale_tab, self._noise_tab, self._actions)
         tip, rot = apply_motion(state.tip, state.rot, delta)
+        groups = state.groups if state.groups is not None else self._groups(state.instance)
         safe, pen, l_safe, tip_label, new_vox = self._measure(tip, rot, state.diameter, state.grid, state.scale,
-                                                              state.record)
+                                                              state.instance, state.record, groups)
         dam_vox = state.damage_voxels + new_vox  # |V_dam_t| = |V_dam_(t-1)| + new voxels
         dam = damage_mm(dam_vox, self._voxel_volume(state.scale), state.diameter)
         cost = (~safe).float()
@@ -465,8 +485,7 @@ class Simulator:
         new = SimState(tip=tip, rot=rot, diameter=state.diameter, instance=state.instance, grid=state.grid,
                        scale=state.scale, step=state.step + 1, region=self._region_of_label[tip_label.long()],
                        penetration=pen, damage=dam, damage_voxels=dam_vox, cost=cost, bone_sum=bone_sum,
-                       record=state.record,
-                       surface=state.surface)
+                       record=state.record, surface=state.surface, groups=groups)
         out = self._outputs(new, r_bone, r_dam, r_enter, r_recover, None, cost, safe, l_safe, tip_label)
         return new, out
 

@@ -8,7 +8,7 @@ under the same actions and generator.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import torch
 
@@ -31,10 +31,12 @@ class SimState:
         damage_voxels: int64[N] |V_dam| in voxels (the number of 1 entries of ``record``).
         cost: float[N] c_t = 1 - safe_t.
         bone_sum: float[N] sum of r_bone paid so far in the episode (for r_enter).
-        record: uint8[N, P + 1] damage record: record[n, k] = 1 when preserve voxel k (ordinal
-            in drill n's grid) is damaged; column P is a write sink for non-preserve samples.
+        record: uint8[N, B] bit-packed damage record (``psp.sim.damage``): bit k is 1 when
+            preserve voxel k (ordinal in drill n's grid) is damaged in this episode.
         surface: float[N, M, 3] this episode's noisy dorsal-surface points, world mm (padding
             rows sit far outside any observation box).
+        groups: not a tensor: the drills of each disk class, ((class, int64 indices), ...), set
+            by ``reset`` (None: recomputed, with one host synchronisation, by the next step).
     """
 
     tip: torch.Tensor
@@ -52,6 +54,7 @@ class SimState:
     bone_sum: torch.Tensor
     record: torch.Tensor
     surface: torch.Tensor
+    groups: tuple | None = field(default=None, compare=False)
 
     @property
     def batch_size(self) -> int:
@@ -62,19 +65,24 @@ class SimState:
         return self.tip.device
 
     def to(self, device: torch.device | str) -> SimState:
-        return SimState(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        groups = None if self.groups is None else tuple((c, i.to(device)) for c, i in self.groups)
+        return SimState(**{n: getattr(self, n).to(device) for n in tensor_fields()}, groups=groups)
 
     def clone(self) -> SimState:
-        return SimState(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
+        return SimState(**{n: getattr(self, n).clone() for n in tensor_fields()}, groups=self.groups)
 
     def __getitem__(self, index) -> SimState:
-        """Select drills (index: int64[K], bool[N] or a slice)."""
-        return SimState(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+        """Select drills (index: int64[K], bool[N] or a slice); groups are recomputed by the next step."""
+        return SimState(**{n: getattr(self, n)[index] for n in tensor_fields()})
 
     def nbytes(self, exclude: tuple[str, ...] = ()) -> int:
         """Bytes held by the state's tensors (names in ``exclude`` left out)."""
-        return sum(getattr(self, f.name).element_size() * getattr(self, f.name).nelement()
-                   for f in fields(self) if f.name not in exclude)
+        return sum(getattr(self, n).element_size() * getattr(self, n).nelement()
+                   for n in tensor_fields() if n not in exclude)
+
+
+def tensor_fields() -> list[str]:
+    return [f.name for f in fields(SimState) if f.name != "groups"]
 
 
 def where_state(mask: torch.Tensor, new: SimState, old: SimState) -> SimState:
@@ -83,11 +91,11 @@ def where_state(mask: torch.Tensor, new: SimState, old: SimState) -> SimState:
     A field that is the same tensor in both (the damage record) is passed through, not copied.
     """
     out = {}
-    for f in fields(old):
-        a, b = getattr(new, f.name), getattr(old, f.name)
+    for name in tensor_fields():
+        a, b = getattr(new, name), getattr(old, name)
         if a is b:
-            out[f.name] = a
+            out[name] = a
             continue
         m = mask.view(-1, *([1] * (a.dim() - 1)))
-        out[f.name] = torch.where(m, a, b)
+        out[name] = torch.where(m, a, b)
     return SimState(**out)

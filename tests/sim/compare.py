@@ -71,15 +71,9 @@ def robust_verdict(ref: ReferenceSim, d, delta: float) -> bool | None:
     return flags.pop() if len(flags) == 1 else None
 
 
-def record_voxels(sim: Simulator, state, n: int, instance) -> set:
+def record_voxels(sim: Simulator, state, n: int) -> set:
     """Flat voxel indices (in the drill's grid) of drill n's damage record."""
-    g = int(state.grid[n])
-    ords = torch.nonzero(state.record[n, :-1]).flatten().numpy()
-    grid = sim.grids[g]
-    from psp.anatomy.labels import PRESERVE
-
-    flat = np.flatnonzero(grid.labels.ravel() == PRESERVE)
-    return set(flat[ords].tolist())
+    return set(sim.damaged_voxels(state, n).tolist())
 
 
 def rollout_compare(seed: int, n: int = 3, steps: int = 3, noise: bool = True, tally: Tally | None = None,
@@ -127,7 +121,7 @@ def rollout_compare(seed: int, n: int = 3, steps: int = 3, noise: bool = True, t
                 "cost": (float(out["cost"][i]), o["cost"]),
                 "lsafe": (float(out["safe_distance"][i]), o["safe_distance"]),
                 "robust": robust_verdict(ref, d, sim.spacing * 1.1),
-                "sim_vox": record_voxels(sim, state, i, instance), "ref_vox": set(d.damaged),
+                "sim_vox": record_voxels(sim, state, i), "ref_vox": set(d.damaged),
                 "h": sim.h, "spacing": sim.spacing,
             }
             if abs(row["lsafe"][0] - row["lsafe"][1]) > sim.h:

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from psp.sim import SimConfig, Simulator
+from psp.sim.damage import damage_count
 from psp.sim.frames import frame_from_direction
 from psp.sim.reference import ReferenceSim
 from tests.sim.synthetic import slab_anatomy
@@ -78,7 +79,7 @@ def test_damage_is_the_muscle_thickness_crossed_and_does_not_grow(world):
         state, out = step(sim, state, a)
         assert out["damage_mm"].item() == pytest.approx(30.0, abs=1e-4)
         assert out["r_dam"].item() == pytest.approx(0.0, abs=1e-6)
-    assert state.damage_voxels.item() == 30 * 32 == int(state.record[0, :-1].sum())
+    assert state.damage_voxels.item() == 30 * 32 == int(damage_count(state.record, sim.num_preserve)[0])
 
 
 def test_touching_no_go_costs_one(world):
