@@ -177,6 +177,17 @@ def test_not_a_mesh_and_bad_units(tmp_path):
         load_mesh_anatomy(d, units="inch")
 
 
+def test_load_anatomy_reads_meshes(tmp_path):
+    from psp.anatomy.sources import load_anatomy
+
+    save(tmp_path / "patient7_L2.ply", torus(shift=SHIFT))
+    (va,) = load_anatomy("mesh", mesh_dir=tmp_path, units="mm", human="Fats", spacing=2.0)
+    assert va.level == "L2" and va.human == tmp_path.name and va.meta["human_params"] == "Fats"
+    # Fats (BMI 36) carries more fat over the muscle than Duke (BMI 22.4)
+    (duke,) = load_anatomy("mesh", path=tmp_path, units="mm", human="Duke", spacing=2.0)
+    assert va.meta["soft_tissue"]["fat_mm"] > duke.meta["soft_tissue"]["fat_mm"] + 20.0
+
+
 # ----------------------------------------------------------------------------- ArtiSynth (real)
 
 @pytest.fixture(scope="module")
