@@ -10,14 +10,15 @@ Both write "action" int64[*B] and work on any batch shape (no Python loop over e
 ``GSFollowerPolicy``: an upper bound that knows the full anatomy. It reads the env's privileged
 ground truth (``DrillEnv(privileged=True)``, the default): ("privileged", "tip"), ("privileged",
 "rot"), ("privileged", "gs_entry"), ("privileged", "gs_exit"), ("privileged", "gs_direction"),
-and "tip_region", "safe_distance", "cost". Every step it picks one action by these rules,
-highest priority first (s = the motion scale row of the tip's region, ``motion_scale``):
+and "tip_region", "safe_distance" (and "cost" when present). Every step it picks one action
+by these rules, highest priority first (s = the motion scale row of the tip's region,
+``motion_scale``):
 
 1. unsafe (cost > 0), past the GS exit (depth r < ``depth_margin``) or about to break out
    (safe distance < ``backoff_safe_mm``): backward.
 2. in soft tissue and far off the GS line (lateral > ``backoff_lateral_mm`` or angle >
    ``backoff_angle``): backward (out to the air, where the side steps are 5 times larger).
-3. where side motion exists (air, soft) and the axis or tip is off the GS by more than
+3. where side motion exists (air, soft) and the axis is off the GS by more than
    ``deadband`` of a step: the rotation (+/-beta, +/-gamma) or translation (+/-y, +/-z) that
    reduces the largest error relative to its step; rotations first (they turn about the tip,
    so they do not move it off the line).
@@ -29,7 +30,10 @@ highest priority first (s = the motion scale row of the tip's region, ``motion_s
 Angles: with d_B = R^T d (the GS direction in the drill frame B), the axis is off by
 atan2(d_B.y, d_B.x) toward e_y, which +gamma reduces (R Rz(g) e1 = cos g e_x + sin g e_y), and
 by atan2(d_B.z, d_B.x) toward e_z, which -beta reduces (R Ry(b) e1 = cos b e_x - sin b e_z).
-Lateral: w = v - (v.d) d with v = tip - gs_entry; the wanted move is -w, expressed in B.
+Lateral: w = v - (v.d) d with v = q - gs_entry, where q is the point of the drill axis nearest
+the GS midpoint (entry + exit) / 2; the wanted move is -w, expressed in B. Aligning the axis at
+the middle of the bone path (rather than at the tip) halves the offset a residual angle error
+leaves at the two ends of that path.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from psp.sim.motion import BACKWARD, FORWARD, NO_MOVE, NUM_ACTIONS, REGION_SOFT
 
 P = "privileged"
 GS_FOLLOWER_IN_KEYS: tuple = ((P, "tip"), (P, "rot"), (P, "gs_entry"), (P, "gs_exit"), (P, "gs_direction"),
-                              "tip_region", "safe_distance", "cost")
+                              "tip_region", "safe_distance")
 
 # action indices (psp.sim.motion): 2/3 +/-y, 4/5 +/-z, 6/7 +/-beta, 8/9 +/-gamma
 _PLUS_Y, _MINUS_Y, _PLUS_Z, _MINUS_Z, _PLUS_BETA, _MINUS_BETA, _PLUS_GAMMA, _MINUS_GAMMA = range(2, 10)
@@ -127,7 +131,9 @@ class GSFollowerPolicy(TensorDictModuleBase):
         d = td.get((P, "gs_direction")).reshape(-1, 3).float()
         region = td.get("tip_region").reshape(-1).long()
         l_safe = td.get("safe_distance").reshape(-1).float()
-        cost = td.get("cost").reshape(-1).float()
+        # "cost" is optional: the safe distance is 0 exactly when the pose is unsafe (rule 1)
+        cost = td.get("cost", None)
+        cost = torch.zeros_like(l_safe) if cost is None else cost.reshape(-1).float()
         scale = self.motion_scale.to(tip.device)[region]  # [M, 5] steps of the tip's region
         rt = rot.transpose(1, 2)
 
@@ -135,8 +141,13 @@ class GSFollowerPolicy(TensorDictModuleBase):
         d_b = (rt @ d[..., None])[..., 0]
         err_gamma = torch.atan2(d_b[:, 1], d_b[:, 0])  # rad, +gamma reduces it when > 0
         err_beta = -torch.atan2(d_b[:, 2], d_b[:, 0])  # rad of +beta wanted
-        # tip error: wanted move -w in B (w = offset of the tip from the GS line)
-        v = tip - entry
+        # axis offset: w = offset from the GS line of the drill axis' point q nearest the middle M
+        # of the GS (half-way through the bone), so that the residual angle error spreads over
+        # +/- half the bone path instead of growing from the tip; the wanted move is -w, in B
+        e_x = rot[..., 0]
+        mid = 0.5 * (entry + exit_)
+        q = tip + ((mid - tip) * e_x).sum(-1, keepdim=True) * e_x
+        v = q - entry
         w = v - (v * d).sum(-1, keepdim=True) * d
         move_b = (rt @ (-w)[..., None])[..., 0]
         depth = ((exit_ - tip) * d).sum(-1)  # r: remaining depth to the GS exit along d, mm

@@ -299,6 +299,26 @@ class DrillEnv(EnvBase):
                              f"{sorted(set(action[bad].tolist()))} (envs {bad.nonzero()[:, 0].tolist()[:10]})")
         return action
 
+    def to(self, device: torch.device | str) -> DrillEnv:
+        """Move the simulator (grids, tables), the state and the specs to ``device``.
+
+        The generator cannot move: a new one on ``device`` is seeded from the old one, so the
+        stream stays deterministic but differs from a fresh env with the same seed there.
+        """
+        device = torch.device(device)
+        same = device.type == self.device.type and (device.index is None or device.index == self.device.index)
+        if same:
+            return self
+        seed = int(torch.randint(0, 2**62, (1,), generator=self._generator, device=self.device))
+        self.sim.to(device)
+        if self._state is not None:
+            self._state = self._state.to(device)
+        self._gs_entry = self._gs_entry.to(device)
+        self._gs_exit = self._gs_exit.to(device)
+        self._generator = torch.Generator(device=device)
+        self._generator.manual_seed(seed)
+        return super().to(device)
+
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self._generator.manual_seed(int(seed))

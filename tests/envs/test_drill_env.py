@@ -203,10 +203,13 @@ def test_device_argument(instances):
     assert env.device == torch.device("cpu")
     td = env.rand_step(env.reset())
     assert all(v.device == torch.device("cpu") for v in td.values(True, True))
+    assert env.to("cpu") is env
     if torch.cuda.is_available():  # pragma: no cover - exercised on a GPU machine
         genv = make(instances, device="cuda")
         gtd = genv.rollout(3, RandomPolicy(seed=0))
         assert gtd["observation"].device.type == "cuda"
+        moved = make(instances).to("cuda")
+        assert moved.rollout(3, RandomPolicy(seed=0))["next", "cost"].device.type == "cuda"
 
 
 def test_sampler_argument_and_scaling(instances):
