@@ -228,8 +228,10 @@ def read_nifti(path: str | Path, what: str = "image") -> tuple[np.ndarray, np.nd
 
 
 def _as_labels(data: np.ndarray, path: Path) -> np.ndarray:
+    """Integer labels in the smallest signed type that holds them (int16 for every TotalSegmentator map)."""
     if np.issubdtype(data.dtype, np.integer):
-        return data.astype(np.int32, copy=False)
+        lo, hi = int(data.min()), int(data.max())
+        return data.astype(np.int16 if -(2**15) <= lo and hi < 2**15 else np.int64, copy=False)
     if not np.issubdtype(data.dtype, np.floating):
         raise ValueError(f"segmentation {path} has dtype {data.dtype}; integer label values are needed")
     rounded = np.rint(data)
@@ -238,7 +240,7 @@ def _as_labels(data: np.ndarray, path: Path) -> np.ndarray:
             f"segmentation {path} holds non-integer values (e.g. {data[rounded != data].flat[0]}): "
             "it looks like an intensity image or a probability map, not a label map"
         )
-    return rounded.astype(np.int32)
+    return _as_labels(rounded.astype(np.int64), path)
 
 
 @dataclass
