@@ -352,6 +352,12 @@ def _bone_from_values(vol: _Vol, values: Sequence[int], name: str, lumbar: bool,
     block = full[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     notes: dict = {}
     if lumbar:
+        cut = [ax for ax in range(3) if lo[ax] == 0 or hi[ax] == full.shape[ax]]
+        if cut:
+            return None, (
+                f"its mask touches the image border (voxel axis {cut}): the vertebra is cut off by the "
+                "scan's field of view; use a scan that covers it whole"
+            ), {}
         largest, sizes = largest_component(block)
         total = int(sizes.sum())
         if len(sizes) > 1:
