@@ -6,6 +6,6 @@ _target_: psp.anatomy.library.build_instances
 humans: [Duke, Ella, Fats, Glenn, Jeduk]
 levels: [L1, L2, L3, L4, L5]
 sides: [left, right]
-spacing: 0.5     # mm
+spacing: 1.0     # mm; 1 mm keeps the CPU simulator fast (0.5 mm: about 5x slower)
 seed: 0          # procedural generator seed
 cache: true      # on-disk cache of grids and gold standards

@@ -1,0 +1,24 @@
+# @package _global_
+# Smoke run: the whole pipeline (anatomy, env, PPO + safety ensemble, checkpoints, final
+# evaluation without/with the filter) in well under a minute on CPU. Tiny observation grid,
+# one level, a few thousand frames; it proves the wiring, not learning.
+#   python -m psp.train +experiment=smoke
+protocol: smoke
+human: Duke
+anatomy:
+  levels: [L3]
+env:
+  num_envs: 16
+  horizon: 32
+  obs_shape: [16, 16, 8]
+  obs_cell: 8.0
+algo:
+  total_frames: 2048
+  frames_per_batch: 512
+  ppo_epochs: 2
+  minibatch_size: 256
+evaluation:
+  episodes: 16
+  num_envs: 16
+checkpoint:
+  every_batches: 2
