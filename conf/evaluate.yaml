@@ -1,0 +1,48 @@
+# Evaluation (SPEC section 10, the paper's Table 2): python -m psp.evaluate <one of>
+#   run=<run folder>                 learned policy, without and with the filter
+#   checkpoint=<file.pt>             the same from a checkpoint file
+#   policy=gs_follower|random human=Duke   scripted reference rows
+#   gather=<folder>                  combine run folders / evaluations under it into Table 2
+# Schema: psp/evaluation/config.py (typed; a misspelt key fails at start). docs/evaluation.md.
+defaults:
+  - evaluate_schema
+  - anatomy: synthetic   # scripted policies only; a run uses its own anatomy (+ anatomy.* overrides)
+  - optional env: cpu    # scripted policies only; a run uses its own env (+ env.* overrides)
+  - _self_
+
+run: null
+checkpoint: null
+which: last              # last | best
+policy: null             # gs_follower | random
+human: null              # null = the run's test human; a name or a list [Duke, Ella]
+episodes: 200            # per policy and human (SPEC section 10)
+num_envs: null           # drills per batch; null = all episodes in one batch
+seed: 1000               # start poses, instances, noise: the same episodes for every policy
+deterministic: true      # argmax actions
+filter: both             # both | without | with
+lambdas: []              # extra filter lambdas (trade-off table + plot), e.g. [0,0.5,1,2,4]
+safety:                  # filter overrides on top of the checkpoint's (null = keep)
+  lmbda: null
+  margin: null
+  margin_mode: null      # constant | forward_step
+references: []           # scripted policies on the same episodes, e.g. [gs_follower,random]
+device: cpu
+num_threads: 1
+gather: null
+gather_evaluate: true    # gather: evaluate run folders without an evaluation
+figures: true
+figure_episodes: 6
+mesh: false              # PLY export of the first trajectory (open3d)
+grade_tolerance_mm: null # breach <= this is grade A; null = half a voxel
+
+hydra:
+  run:
+    dir: ${psp_eval_dir:${run},${checkpoint},${policy},${human},${gather}}/${now:%Y%m%d-%H%M%S}
+  sweep:
+    dir: multirun/evaluate/${now:%Y%m%d-%H%M%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [run, checkpoint, gather, hydra.launcher, hydra/launcher]

@@ -1,0 +1,42 @@
+"""Evaluate a learned or scripted policy on the SPEC section 10 protocol (the paper's Table 2).
+
+    python -m psp.evaluate run=runs/individual__Duke__0__20250101-120000          # w/o and w/ filter
+    python -m psp.evaluate checkpoint=runs/.../checkpoints/best.pt episodes=50
+    python -m psp.evaluate run=RUN lambdas=[0,0.5,1,2,4]                            # lambda trade-off
+    python -m psp.evaluate -m run=RUN safety.lmbda=0,1,2                            # the same as a multirun
+    python -m psp.evaluate policy=gs_follower human=Duke episodes=50                # reference rows
+    python -m psp.evaluate gather=multirun/table2                                   # combined Table 2
+
+Wiring only: conf/evaluate.yaml (schema psp.evaluation.config) -> psp.evaluation.app. Output
+folder: Hydra's run dir (default <run>/evaluation/<timestamp>, evaluations/<policy>__<human>/...,
+<gather>/table2/...), override with hydra.run.dir=... . Files: results.csv, results.md,
+episodes.csv, trajectories.npz, PNG figures (docs/evaluation.md).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+import psp.evaluation.config  # noqa: F401  (registers evaluate_schema and the psp_eval_dir resolver)
+from psp import runs
+from psp.evaluation.app import run_from_config
+
+
+@hydra.main(config_path="../conf", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    hc = HydraConfig.get()
+    out_dir = Path(hc.runtime.output_dir)
+    runs.setup_process(cfg.num_threads)
+    paths = run_from_config(cfg, out_dir, overrides=hc.overrides.task)
+    md = paths.get("markdown")
+    if md is not None:
+        print(Path(md).read_text())
+    print(f"results: {out_dir}")
+
+
+if __name__ == "__main__":
+    main()

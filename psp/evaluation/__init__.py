@@ -1,0 +1,35 @@
+"""Evaluation of learned and scripted policies (SPEC section 10, the paper's Table 2).
+
+- ``rollout``: N trajectories through the batched env, seeded, the same episodes for every policy.
+- ``metrics``: angle and entry point against the GS, Gertzbein-Robbins-style breach grades.
+- ``tables``: per-episode rows, summaries, Table 2 / details / trade-off markdown, CSV I/O.
+- ``evaluator``: load a checkpoint, evaluate it without / with the filter and over lambdas,
+  scripted references, write the results folder.
+- ``gather``: combine run folders and evaluations under a folder into one Table 2.
+- ``figures``: trajectories (Fig. 3), learning curves (Fig. 4a, b), safe-distance map (Fig. 4c),
+  trade-off plot, PLY export.
+
+Entry point: ``python -m psp.evaluate`` (conf/evaluate.yaml); docs/evaluation.md.
+"""
+
+from psp.evaluation.evaluator import (
+    EvaluationResult,
+    LeakageWarning,
+    LoadedAgent,
+    evaluate_agent,
+    evaluate_run_folder,
+    evaluate_scripted,
+    find_checkpoint,
+    is_run_folder,
+    load_agent,
+    write_results,
+)
+from psp.evaluation.metrics import GRADES, DrillGrader, angle_to_gs
+from psp.evaluation.rollout import Trajectories, rollout
+from psp.evaluation.tables import SUMMARY_COLUMNS, read_csv, summarize
+
+__all__ = [
+    "DrillGrader", "EvaluationResult", "GRADES", "LeakageWarning", "LoadedAgent", "SUMMARY_COLUMNS",
+    "Trajectories", "angle_to_gs", "evaluate_agent", "evaluate_run_folder", "evaluate_scripted",
+    "find_checkpoint", "is_run_folder", "load_agent", "read_csv", "rollout", "summarize", "write_results",
+]

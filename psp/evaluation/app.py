@@ -1,0 +1,105 @@
+"""What ``python -m psp.evaluate`` does with its config: pick the mode, evaluate, write, report.
+
+Modes (``psp.evaluation.config.EvaluateConfig``): ``gather=DIR``, ``run=DIR`` / ``checkpoint=FILE``
+(learned policy, without and with the filter, ``lambdas`` swept on the same episodes,
+``references`` alongside), ``policy=NAME`` (scripted reference rows). For a run, the env and
+anatomy are the run's own; command-line ``env.*`` / ``anatomy.*`` overrides apply on top of them
+(e.g. ``anatomy.levels=[L3]``), and ``safety.*`` overrides the filter.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from psp.evaluation.config import FILTER_MODES
+
+log = logging.getLogger("psp.evaluate")
+
+
+def _cli_overrides(overrides: Sequence[str], prefix: str) -> dict[str, Any]:
+    """{key: value} of the command line's ``prefix.key=value`` overrides (``+`` allowed)."""
+    dotlist = []
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+~")
+        if "=" in o and key.startswith(prefix + "."):
+            dotlist.append(f"{key[len(prefix) + 1:]}={o.split('=', 1)[1]}")
+    return OmegaConf.to_container(OmegaConf.from_dotlist(dotlist), resolve=True) if dotlist else {}
+
+
+def _humans(value: Any) -> list[str] | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return [value]
+    return [str(v) for v in value]
+
+
+def _check(cfg: DictConfig) -> str:
+    modes = [k for k in ("gather", "run", "checkpoint", "policy") if cfg.get(k)]
+    if not modes:
+        raise ValueError("nothing to evaluate: give run=<run folder>, checkpoint=<file.pt>, "
+                         "policy=gs_follower|random human=<name>, or gather=<folder>")
+    if len(modes) > 1:
+        raise ValueError(f"give only one of run, checkpoint, policy, gather (got {modes})")
+    if cfg.filter not in FILTER_MODES:
+        raise ValueError(f"filter must be one of {FILTER_MODES}, got {cfg.filter!r}")
+    if cfg.episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+    return modes[0]
+
+
+def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[str] = ()) -> dict[str, Path]:
+    """Evaluate what ``cfg`` names and write the results into ``out_dir``; returns the written paths."""
+    from psp.evaluation import evaluator as ev
+
+    mode = _check(cfg)
+    out_dir = Path(out_dir)
+    if mode == "gather":
+        from psp.evaluation.gather import gather
+
+        def _evaluate(run_dir: Path, target: Path) -> None:
+            ev.evaluate_run_folder(run_dir, target, which=cfg.which, episodes=int(cfg.episodes),
+                                   num_envs=cfg.num_envs, seed=int(cfg.seed), deterministic=bool(cfg.deterministic),
+                                   references=list(cfg.references), device=cfg.device,
+                                   grade_tolerance_mm=cfg.grade_tolerance_mm)
+
+        _, paths = gather(cfg.gather, out_dir, evaluate_missing=bool(cfg.gather_evaluate), evaluate_run=_evaluate,
+                          figures=bool(cfg.figures))
+        return paths
+    if mode == "policy":
+        anatomy = cfg.anatomy
+        if anatomy is None:
+            raise ValueError("policy=... needs an anatomy config (conf/anatomy/synthetic.yaml is the default)")
+        result = ev.evaluate_scripted([str(cfg.policy), *[str(r) for r in cfg.references if r != cfg.policy]],
+                                      _humans(cfg.human) or [], anatomy, cfg.env, episodes=int(cfg.episodes),
+                                      num_envs=cfg.num_envs, seed=int(cfg.seed), device=cfg.device,
+                                      grade_tolerance_mm=cfg.grade_tolerance_mm)
+        title = f"Evaluation of the scripted policy {cfg.policy}"
+        return ev.write_results(result, out_dir, title=title, figures=bool(cfg.figures),
+                                figure_episodes=int(cfg.figure_episodes), mesh=bool(cfg.mesh))
+    ckpt = ev.find_checkpoint(cfg.run, cfg.which) if mode == "run" else Path(cfg.checkpoint)
+    loaded = ev.load_agent(ckpt, OmegaConf.to_container(cfg.safety, resolve=True), device=cfg.device)
+    anatomy_over = _cli_overrides(overrides, "anatomy")
+    if anatomy_over:
+        loaded.config = OmegaConf.merge(loaded.config, {"anatomy": anatomy_over})
+    env_over = _cli_overrides(overrides, "env")
+    result = ev.evaluate_agent(loaded, _humans(cfg.human), episodes=int(cfg.episodes), num_envs=cfg.num_envs,
+                               seed=int(cfg.seed), deterministic=bool(cfg.deterministic), filter_mode=cfg.filter,
+                               lambdas=[float(x) for x in cfg.lambdas], references=list(cfg.references),
+                               env_overrides=env_over, device=cfg.device, grade_tolerance_mm=cfg.grade_tolerance_mm)
+    paths = ev.write_results(result, out_dir, title=f"Evaluation of {loaded.source}", figures=bool(cfg.figures),
+                             figure_episodes=int(cfg.figure_episodes), mesh=bool(cfg.mesh))
+    if cfg.figures:
+        from psp.evaluation.figures import safe_distance_map
+
+        env_cfg = OmegaConf.to_container(loaded.config.env, resolve=True) if loaded.config.env is not None else {}
+        env_cfg.update(env_over)
+        traj, instances = next(iter(result.trajectories.values()))
+        paths["safe_distance"] = safe_distance_map(loaded.agent, env_cfg, instances, int(traj.instance[0]),
+                                                   out_dir / "safe_distance_map.png", device=cfg.device)
+    return paths

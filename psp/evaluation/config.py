@@ -1,0 +1,90 @@
+"""Typed schema of ``conf/evaluate.yaml`` (``python -m psp.evaluate``), registered in the ConfigStore.
+
+What to evaluate is one of:
+  run=<run folder>            a learned policy from ``python -m psp.train`` (its checkpoints/<which>.pt)
+  checkpoint=<file.pt>        the same from a checkpoint file
+  policy=gs_follower|random   a scripted reference policy (needs ``human``)
+  gather=<folder>             no new evaluation of its own: combine every evaluation and run folder
+                              found under <folder> into one Table 2 (evaluating runs that have none)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+FILTER_MODES = ("both", "without", "with")
+
+
+@dataclass
+class SafetyOverrides:
+    """Filter settings applied on top of the checkpoint's ``safety`` section (null = keep it).
+
+    ``lmbda`` is the filter's lambda (``SafetyFilter(lmbda=...)``, the training key
+    ``safety.lmbda``): ``python -m psp.evaluate -m run=... safety.lmbda=0,1,2`` sweeps it.
+    """
+
+    lmbda: float | None = None
+    margin: float | None = None  # mm (margin_mode=constant)
+    margin_mode: str | None = None  # constant | forward_step
+
+
+@dataclass
+class EvaluateConfig:
+    """Root of ``conf/evaluate.yaml``."""
+
+    run: str | None = None  # a run folder of python -m psp.train
+    checkpoint: str | None = None  # a checkpoint file (instead of run)
+    which: str = "last"  # last | best: which checkpoint of the run folder
+    policy: str | None = None  # gs_follower | random: a scripted policy instead of a checkpoint
+    human: Any = None  # human(s) to evaluate on; null = the run's test human(s) (required for policy)
+    episodes: int = 200  # trajectories per policy and human (SPEC section 10)
+    num_envs: int | None = None  # drills per batch; null = all episodes in one batch
+    seed: int = 1000  # evaluation seed: start poses, instances, noise (shared by all policies)
+    deterministic: bool = True  # argmax actions (else sampled)
+    filter: str = "both"  # both | without | with (learned policies)
+    lambdas: list[float] = field(default_factory=list)  # extra lambdas: the trade-off, no retraining
+    safety: SafetyOverrides = field(default_factory=SafetyOverrides)
+    references: list[str] = field(default_factory=list)  # scripted policies evaluated on the same episodes
+    anatomy: Any = None  # anatomy for scripted policies (group conf/anatomy); runs use their own
+    env: Any = None  # env for scripted policies (group conf/env); runs use their own + env.* overrides
+    device: str = "cpu"
+    num_threads: int = 1  # torch CPU threads
+    gather: str | None = None  # a folder: combine its evaluations / run folders into Table 2
+    gather_evaluate: bool = True  # gather: evaluate run folders that have no evaluation yet
+    figures: bool = True  # trajectory figure (and trade-off plot with lambdas)
+    figure_episodes: int = 6  # trajectories drawn per figure
+    mesh: bool = False  # PLY export of one trajectory inside the anatomy (open3d)
+    grade_tolerance_mm: float | None = None  # breach <= this is grade A; null = half a voxel
+
+
+def _eval_dir(run: str | None, checkpoint: str | None, policy: str | None, human: Any,
+              gather: str | None) -> str:
+    """Base folder of an evaluation's output (Hydra's run dir adds a timestamp):
+    <run>/evaluation, <run of the checkpoint>/evaluation, evaluations/<policy>__<human>,
+    <gather>/table2."""
+    if gather:
+        return str(Path(gather) / "table2")
+    if run:
+        return str(Path(run) / "evaluation")
+    if checkpoint:
+        p = Path(checkpoint)
+        if p.parent.name == "checkpoints":
+            return str(p.parent.parent / "evaluation")
+        return str(Path("evaluations") / p.stem)
+    who = "+".join(human) if isinstance(human, (list, tuple)) or OmegaConf.is_list(human) else str(human)
+    return str(Path("evaluations") / f"{policy or 'none'}__{who}")
+
+
+def register_configs() -> None:
+    """Register ``evaluate_schema`` and the ``psp_eval_dir`` resolver (idempotent)."""
+    ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
+    if not OmegaConf.has_resolver("psp_eval_dir"):
+        OmegaConf.register_new_resolver("psp_eval_dir", _eval_dir)
+
+
+register_configs()

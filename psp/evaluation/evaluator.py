@@ -1,0 +1,396 @@
+"""Evaluate a checkpoint or a scripted policy on the SPEC section 10 protocol; write the results.
+
+    loaded = load_agent(find_checkpoint("runs/individual__Duke__0__..."))
+    result = evaluate_agent(loaded, humans=["Duke"], episodes=200, lambdas=[0, 1, 2])
+    result = evaluate_scripted(["gs_follower", "random"], ["Duke"], anatomy_cfg, env_cfg, episodes=50)
+    write_results(result, out_dir)          # results.csv, results.md, episodes.csv, trajectories.npz, figures
+
+For each human: one batched env over that human's instances (L1..L5, both sides, uniform), a
+random start pose per episode (the env's reset), the same seed for every policy of the call
+(``psp.evaluation.rollout``), so "without filter", "with filter", every lambda and the scripted
+references are compared on the same episodes. A learned policy is evaluated in
+deterministic (argmax) mode by default, without and with the filter.
+
+Bad input: a folder that is not a run folder, a missing or corrupt checkpoint, a checkpoint
+whose observation grid or modules do not fit the env / model it asks for (``CheckpointError``
+naming the mismatch); a cross-validation checkpoint evaluated on one of its training humans gets
+a ``LeakageWarning`` naming the human (its result is not a held-out result).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from psp import runs
+from psp.evaluation import atomic
+from psp.evaluation.metrics import DrillGrader
+from psp.evaluation.rollout import Trajectories, rollout
+from psp.evaluation.tables import (
+    EPISODE_COLUMNS,
+    SUMMARY_COLUMNS,
+    episode_rows,
+    ideal_by_human,
+    results_markdown,
+    summarize,
+    to_csv,
+)
+
+log = logging.getLogger("psp.evaluate")
+
+AGENT_POLICY = "agent"  # the ``policy`` column of a learned policy's rows
+SCRIPTED_PROTOCOL = "scripted"
+
+
+class LeakageWarning(UserWarning):
+    """A cross-validation checkpoint is evaluated on a human it was trained on."""
+
+
+@dataclass
+class LoadedAgent:
+    """A checkpoint ready to evaluate.
+
+    Attributes:
+        source: the run folder's name (or the checkpoint path outside a run folder).
+        checkpoint: the .pt file.
+        run_dir: its run folder (None for a loose checkpoint).
+        config: the typed training config saved in the checkpoint.
+        protocol: ``psp.train.Protocol`` (train and test humans).
+        agent: ``psp.models.Agent`` with the checkpoint's weights (eval mode).
+        grid_shape: (X, Y, Z) observation cells the networks expect.
+        frames: env frames the checkpoint was trained for.
+    """
+
+    source: str
+    checkpoint: Path
+    run_dir: Path | None
+    config: DictConfig
+    protocol: Any
+    agent: Any
+    grid_shape: tuple[int, int, int]
+    frames: int
+
+
+@dataclass
+class EvaluationResult:
+    """Rows and trajectories of one evaluation call.
+
+    Attributes:
+        episodes: per-episode rows (``EPISODE_COLUMNS``).
+        summary: per-(policy, human, filter, lambda) rows (``SUMMARY_COLUMNS``).
+        trajectories: {(policy, human, filter, lmbda): (Trajectories, instances)} for figures.
+        notes: lines for the results.md header (what was evaluated, warnings).
+    """
+
+    episodes: list[dict] = field(default_factory=list)
+    summary: list[dict] = field(default_factory=list)
+    trajectories: dict[tuple, tuple[Trajectories, list]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def extend(self, other: EvaluationResult) -> None:
+        self.episodes += other.episodes
+        self.summary += other.summary
+        self.trajectories.update(other.trajectories)
+        self.notes += [n for n in other.notes if n not in self.notes]
+
+
+# --- loading --------------------------------------------------------------------------------
+
+
+def is_run_folder(path: str | Path) -> bool:
+    p = Path(path)
+    return p.is_dir() and (p / "config.yaml").is_file() and (p / "checkpoints").is_dir()
+
+
+def find_checkpoint(run: str | Path, which: str = "last") -> Path:
+    """``<run>/checkpoints/<which>.pt`` of a run folder, with clear errors for anything else."""
+    p = Path(run)
+    if which not in ("last", "best"):
+        raise ValueError(f"which must be 'last' or 'best', got {which!r}")
+    if not p.exists():
+        raise FileNotFoundError(f"run={p}: no such folder")
+    if p.is_file():
+        raise ValueError(f"run={p} is a file; give a run folder as run=... or a checkpoint file as checkpoint=...")
+    if not is_run_folder(p):
+        raise ValueError(
+            f"run={p} is not a psp run folder (it needs config.yaml and checkpoints/ written by "
+            "python -m psp.train); give run=<run folder> or checkpoint=<file.pt>"
+        )
+    ckpt = runs.checkpoint_path(p, which)
+    if not ckpt.is_file():
+        have = sorted(f.name for f in (p / "checkpoints").glob("*.pt"))
+        raise runs.CheckpointError(f"run folder {p} has no checkpoints/{which}.pt (it has {have or 'none'}); "
+                                   "the run stopped before its first checkpoint, or try which=last")
+    return ckpt
+
+
+def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
+               device: str | torch.device = "cpu") -> LoadedAgent:
+    """Build the agent of a checkpoint and load its weights.
+
+    Args:
+        checkpoint: a .pt written by ``psp.train`` (``psp.runs.save_checkpoint``).
+        safety: filter overrides {lmbda, margin, margin_mode} (None values keep the checkpoint's).
+        device: torch device of the networks.
+    """
+    from psp.models import make_agent
+    from psp.train import forward_steps, resolve_protocol, typed
+
+    path = Path(checkpoint)
+    state = runs.load_checkpoint(path)
+    try:
+        cfg = typed(state["config"])
+    except Exception as err:  # omegaconf's validation errors have many types
+        raise runs.CheckpointError(
+            f"checkpoint {path} holds a training config that does not fit the current schema "
+            f"({type(err).__name__}: {err}); it comes from an incompatible version of psp"
+        ) from err
+    over = {k: v for k, v in dict(safety or {}).items() if v is not None}
+    if over:
+        cfg = OmegaConf.merge(cfg, {"safety": over})
+    grid_shape = tuple(int(s) for s in state["grid_shape"])
+    agent = make_agent(grid_shape, cfg.model, cfg.safety, margin_by_region=forward_steps(cfg))
+    runs.load_module_state(agent.modules(), state["modules"], str(path))
+    agent.modules().to(device).eval()
+    agent.filter.to(device)
+    run_dir = path.parent.parent if path.parent.name == "checkpoints" else None
+    source = run_dir.name if run_dir is not None else str(path)
+    return LoadedAgent(source=source, checkpoint=path, run_dir=run_dir, config=cfg, protocol=resolve_protocol(cfg),
+                       agent=agent, grid_shape=grid_shape, frames=int(state["frames"]))
+
+
+def check_leakage(loaded: LoadedAgent, humans: Sequence[str]) -> list[str]:
+    """Warn (``LeakageWarning``) for every test human a cross-validation checkpoint trained on."""
+    notes = []
+    p = loaded.protocol
+    for h in humans:
+        if p.name == "crossval" and h in p.train_humans:
+            msg = (f"leakage: {loaded.source} is a crossval checkpoint held out on {list(p.eval_humans)}; "
+                   f"it was trained on {h}, so its result on {h} is not a held-out result")
+            warnings.warn(msg, LeakageWarning, stacklevel=2)
+            log.warning(msg)
+            notes.append(f"WARNING: {msg}")
+        elif p.name != "crossval" and h not in p.eval_humans:
+            notes.append(f"note: {loaded.source} was trained on {list(p.train_humans)}; {h} is unseen "
+                         "(a generalisation test, not the individual protocol)")
+    return notes
+
+
+# --- envs -----------------------------------------------------------------------------------
+
+
+def build_human_instances(anatomy: Any, human: str) -> list:
+    """The instances (L1..L5 x sides of the anatomy config) of one human."""
+    from psp.envs.factory import build_anatomy
+
+    node = OmegaConf.to_container(anatomy, resolve=True) if OmegaConf.is_config(anatomy) else dict(anatomy or {})
+    node["humans"] = [human]
+    return build_anatomy(node)
+
+
+def make_eval_env(env_cfg: Any, instances: list, episodes: int, num_envs: int | None, seed: int,
+                  device: str | torch.device, observation: bool | None = None):
+    """The batched evaluation env: no augmentation, privileged keys on, batch = min(episodes, num_envs)."""
+    from psp.envs import make_env
+
+    batch = min(int(episodes), int(num_envs)) if num_envs else int(episodes)
+    over: dict[str, Any] = {"privileged": True}
+    if observation is not None:
+        over["observation"] = bool(observation)
+    return make_env(env_cfg, instances, num_envs=batch, seed=seed, device=device, augment=False, **over)
+
+
+def _labels(source: str, protocol: str, policy: str, role: str, filt: bool, lmbda: float, margin: str,
+            seed: int) -> dict:
+    return {"source": source, "protocol": protocol, "policy": policy, "role": role, "filter": int(filt),
+            "lmbda": lmbda, "margin": margin, "seed": int(seed)}
+
+
+def _run_variant(env, instances, grader, policy, labels: dict, episodes: int, seed: int, deterministic: bool,
+                 result: EvaluationResult, ideal: Mapping) -> None:
+    traj = rollout(env, policy, episodes, seed=seed, deterministic=deterministic)
+    rows = episode_rows(traj, instances, grader, labels)
+    summary = summarize(rows, ideal)
+    if not labels["filter"]:
+        for s in summary:
+            s["intervention_rate_pct"] = math.nan  # no filter: nothing could intervene
+    result.episodes += rows
+    result.summary += summary
+    for s in summary:
+        result.trajectories[(s["policy"], s["human"], s["filter"], s["lmbda"])] = (traj, instances)
+        log.info("%s %s %s filter=%s lmbda=%s: safe %.1f%%, penetration %.1f mm (%.0f%% GS), damage %.1f mm",
+                 s["source"], s["policy"], s["human"], s["filter"], s["lmbda"], s["safe_rate_pct"],
+                 s["penetration_mm"], s["penetration_gs_pct"], s["damage_mm"])
+
+
+def _margin_label(filt) -> str:
+    return "forward_step" if filt.margin_by_region is not None else f"{filt.margin:g}"
+
+
+def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, episodes: int = 200,
+                   num_envs: int | None = None, seed: int = 1000, deterministic: bool = True,
+                   filter_mode: str = "both", lambdas: Sequence[float] = (), references: Sequence[str] = (),
+                   env_overrides: Mapping[str, Any] | None = None, device: str | torch.device = "cpu",
+                   grade_tolerance_mm: float | None = None) -> EvaluationResult:
+    """Evaluate a loaded checkpoint (see the module docstring).
+
+    Args:
+        humans: test humans; None = the checkpoint's protocol's test humans.
+        filter_mode: "both" (without and with the filter), "without" or "with".
+        lambdas: further filter lambdas (role "sweep"), same episodes, no retraining.
+        references: scripted policies ("gs_follower", "random") run on the same episodes.
+        env_overrides: env config keys applied on top of the checkpoint's env config.
+    """
+    from psp.policies import make_policy
+
+    if filter_mode not in ("both", "without", "with"):
+        raise ValueError(f"filter must be both, without or with, got {filter_mode!r}")
+    humans = list(humans) if humans else list(loaded.protocol.eval_humans)
+    result = EvaluationResult(notes=check_leakage(loaded, humans))
+    cfg = loaded.config
+    env_cfg = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else {}
+    env_cfg.update(dict(env_overrides or {}))
+    agent = loaded.agent
+    filt = agent.filter
+    default_lmbda = float(filt.lmbda)
+    proto = str(loaded.protocol.name)
+    margin = _margin_label(filt)
+    for human in humans:
+        instances = build_human_instances(cfg.anatomy, human)
+        env = make_eval_env(env_cfg, instances, episodes, num_envs, seed, device, observation=True)
+        shape = tuple(int(s) for s in env.observation_spec["observation"].shape[-3:])
+        if shape != loaded.grid_shape:
+            raise runs.CheckpointError(
+                f"checkpoint {loaded.checkpoint} expects observation grids of {list(loaded.grid_shape)} cells, "
+                f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
+                "(drop env.obs_shape / env.obs_cell overrides)"
+            )
+        grader = DrillGrader(instances, drill_length=env.config.drill_length, tolerance_mm=grade_tolerance_mm)
+        ideal = ideal_by_human(instances)
+        if filter_mode in ("both", "without"):
+            _run_variant(env, instances, grader, agent.policy(False),
+                         _labels(loaded.source, proto, AGENT_POLICY, "without_filter", False, math.nan, "", seed),
+                         episodes, seed, deterministic, result, ideal)
+        if filter_mode in ("both", "with"):
+            sweep = [default_lmbda] + [float(x) for x in lambdas if float(x) != default_lmbda]
+            try:
+                for k, lm in enumerate(sweep):
+                    filt.lmbda = lm
+                    role = "with_filter" if k == 0 else "sweep"
+                    _run_variant(env, instances, grader, agent.policy(True),
+                                 _labels(loaded.source, proto, AGENT_POLICY, role, True, lm, margin, seed),
+                                 episodes, seed, deterministic, result, ideal)
+            finally:
+                filt.lmbda = default_lmbda
+        for name in references:
+            _run_variant(env, instances, grader, make_policy(name, env, seed=seed),
+                         _labels(loaded.source, SCRIPTED_PROTOCOL, name, "reference", False, math.nan, "", seed),
+                         episodes, seed, deterministic, result, ideal)
+        env.close()
+    result.notes.insert(0, f"checkpoint: {loaded.checkpoint} ({loaded.protocol.name}, trained on "
+                           f"{list(loaded.protocol.train_humans)}, {loaded.frames} frames); {episodes} episodes "
+                           f"per policy and human, seed {seed}, {'deterministic' if deterministic else 'sampled'} "
+                           f"actions; filter lambda {default_lmbda:g}, margin {margin}")
+    return result
+
+
+def evaluate_scripted(policies: Sequence[str], humans: Sequence[str], anatomy: Any, env_cfg: Any, *,
+                      episodes: int = 200, num_envs: int | None = None, seed: int = 1000,
+                      device: str | torch.device = "cpu", grade_tolerance_mm: float | None = None,
+                      source: str = "") -> EvaluationResult:
+    """Evaluate scripted policies (``psp.policies``: gs_follower, random) as reference rows.
+
+    The env runs without the observation grid (neither policy reads it; the random draws of a
+    reset do not depend on it, so the episodes are those of a learned policy's evaluation with
+    the same seed and env settings).
+    """
+    from psp.policies import POLICIES, make_policy
+
+    bad = [p for p in policies if p not in POLICIES]
+    if bad:
+        raise ValueError(f"unknown scripted policy {bad}; choose among {list(POLICIES)}")
+    if not humans:
+        raise ValueError("a scripted policy needs the human(s) to evaluate on: human=Duke (or human=[Duke,Ella])")
+    result = EvaluationResult()
+    for human in humans:
+        instances = build_human_instances(anatomy, human)
+        env = make_eval_env(env_cfg, instances, episodes, num_envs, seed, device, observation=False)
+        grader = DrillGrader(instances, drill_length=env.config.drill_length, tolerance_mm=grade_tolerance_mm)
+        ideal = ideal_by_human(instances)
+        for name in policies:
+            _run_variant(env, instances, grader, make_policy(name, env, seed=seed),
+                         _labels(source or name, SCRIPTED_PROTOCOL, name, "reference", False, math.nan, "", seed),
+                         episodes, seed, True, result, ideal)
+        env.close()
+    result.notes.append(f"scripted policies {list(policies)} on {list(humans)}: {episodes} episodes each, seed {seed}")
+    return result
+
+
+# --- output ---------------------------------------------------------------------------------
+
+
+def trajectories_npz(result: EvaluationResult) -> dict[str, np.ndarray]:
+    """Arrays for ``trajectories.npz``: per variant k, ``k_<name>`` arrays and a ``keys`` table."""
+    out: dict[str, np.ndarray] = {}
+    keys = []
+    for k, (key, (traj, instances)) in enumerate(result.trajectories.items()):
+        keys.append("|".join(str(x) for x in key))
+        out[f"{k}_tip_path"] = traj.tip_path.numpy().astype(np.float32)
+        out[f"{k}_rot"] = traj.rot.numpy().astype(np.float32)
+        out[f"{k}_instance"] = traj.instance.numpy()
+        out[f"{k}_instance_name"] = np.array([instances[int(i)].name for i in traj.instance])
+        out[f"{k}_diameter"] = traj.diameter.numpy()
+        out[f"{k}_safe"] = traj.safe.numpy()
+    out["keys"] = np.array(keys)
+    return out
+
+
+def write_results(result: EvaluationResult, out_dir: str | Path, title: str = "Evaluation",
+                  figures: bool = True, figure_episodes: int = 6, mesh: bool = False) -> dict[str, Path]:
+    """Write results.csv, results.md, episodes.csv, trajectories.npz (+ figures) into ``out_dir``.
+
+    Every file is written atomically (temp file + os.replace) and only after all rollouts have
+    finished, so an interrupted evaluation leaves no partial table.
+    """
+    import io
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "episodes": atomic.write_text(out / "episodes.csv", to_csv(result.episodes, EPISODE_COLUMNS)),
+        "results": atomic.write_text(out / "results.csv", to_csv(result.summary, SUMMARY_COLUMNS)),
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **trajectories_npz(result))
+    paths["trajectories"] = atomic.write_bytes(out / "trajectories.npz", buf.getvalue())
+    if figures:
+        from psp.evaluation import figures as figs
+
+        paths.update(figs.evaluation_figures(result, out, episodes=figure_episodes))
+    if mesh:
+        from psp.evaluation import figures as figs
+
+        key, (traj, instances) = next(iter(result.trajectories.items()))
+        paths["mesh"] = figs.export_trajectory_mesh(traj, instances, 0, out / "mesh")
+    paths["markdown"] = atomic.write_text(out / "results.md", results_markdown(result.summary, title,
+                                                                                    result.notes))
+    return paths
+
+
+def evaluate_run_folder(run_dir: str | Path, out_dir: str | Path, which: str = "last", **kwargs) -> EvaluationResult:
+    """``evaluate_agent`` on a run folder's checkpoint with the SPEC section 10 defaults (``kwargs``
+    override ``evaluate_agent``'s keywords) and ``write_results`` into ``out_dir``."""
+    device = kwargs.pop("device", "cpu")
+    loaded = load_agent(find_checkpoint(run_dir, which), device=device)
+    result = evaluate_agent(loaded, device=device, **kwargs)
+    write_results(result, out_dir, title=f"Evaluation of {loaded.source}")
+    return result

@@ -1,0 +1,386 @@
+"""Figures of an evaluation (matplotlib, Agg backend, PNG) and a PLY export of a trajectory.
+
+- ``plot_trajectories``: tip paths and final drill axes over the anatomy, forward (coronal, x-z),
+  side (sagittal, y-z) and top (axial, x-y) views through the GS entry (paper Figure 3).
+- ``plot_learning_curves``: metrics of run folders against collected frames, one line per run,
+  one figure per protocol (paper Figure 4a, b).
+- ``safe_distance_map``: the ensemble's predicted safe distance (and the simulator's true l_safe)
+  for drill tips on a plane through the pedicle, drill along the GS, with the vertebra outline
+  (paper Figure 4c).
+- ``plot_tradeoff``: penetration against safe rate, one point per filter lambda.
+- ``export_trajectory_mesh``: PLY meshes (open3d, imported lazily) of the anatomy's surfaces, the
+  GS drill, the final drill and the tip path of one trajectory.
+
+Every file is written atomically (temp file in the target folder + os.replace).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from psp.anatomy.labels import CANCELLOUS, CORTICAL, LABEL_COLORS, LABEL_NAMES, NOGO
+
+_VIEWS = {  # name: (axis held fixed, (horizontal axis, vertical axis))
+    "forward (x-z)": (1, (0, 2)),
+    "side (y-z)": (0, (1, 2)),
+    "top (x-y)": (2, (0, 1)),
+}
+_AXIS = "xyz"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
+    """``fig.savefig`` to ``path`` atomically, then close the figure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        _plt().close(fig)
+    return path
+
+
+def _label_rgb(plane: np.ndarray) -> np.ndarray:
+    lut = np.array([LABEL_COLORS[k] for k in sorted(LABEL_COLORS)], dtype=np.float32)
+    return lut[np.clip(plane, 0, len(lut) - 1)]
+
+
+def _legend_handles():
+    from matplotlib.patches import Patch
+
+    return [Patch(color=LABEL_COLORS[k], label=LABEL_NAMES[k]) for k in sorted(LABEL_NAMES) if k]
+
+
+# --- trajectories (Figure 3) ------------------------------------------------------------------
+
+
+def plot_trajectories(traj, instances: Sequence, indices: Sequence[int] | None = None, path: str | Path = "traj.png",
+                      title: str = "", max_episodes: int = 6, axis_length: float = 60.0) -> Path:
+    """Tip paths over one vertebra in forward, side and top views.
+
+    Args:
+        traj: ``psp.evaluation.rollout.Trajectories``.
+        instances: the env's instances (``traj.instance`` indexes them).
+        indices: episodes to draw; None = up to ``max_episodes`` on the vertebra with most episodes.
+            Only episodes on the vertebra of the first drawn episode are drawn.
+        path: PNG to write.
+        axis_length: mm of the final drill axis drawn behind the tip.
+    The background of each view is the label slice through the GS entry of that episode's
+    instance; green = safe episode, red = unsafe; the GS is the dashed black line, o = start.
+    """
+    plt = _plt()
+    if indices is None:
+        # the vertebra with the most episodes (both sides share its grid)
+        grid_ids = [id(instances[int(i)].grid) for i in traj.instance]
+        best = max(set(grid_ids), key=lambda g: (grid_ids.count(g), -grid_ids.index(g)))
+        indices = [n for n, g in enumerate(grid_ids) if g == best][:max_episodes]
+    indices = list(indices)
+    if not indices:
+        raise ValueError("plot_trajectories: no episode to draw")
+    inst0 = instances[int(traj.instance[indices[0]])]
+    grid = inst0.grid
+    indices = [n for n in indices if instances[int(traj.instance[n])].grid is grid]
+    gs = inst0.gs
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.2))
+    lo, hi = grid.lower_mm, grid.lower_mm + grid.extent_mm
+    for ax, (name, (fixed, (h, v))) in zip(axes, _VIEWS.items(), strict=True):
+        idx = int(np.clip(grid.world_to_index(np.asarray(gs.entry))[fixed], 0, grid.shape[fixed] - 1))
+        plane = np.take(grid.labels, idx, axis=fixed)  # dims (h, v) in axis order
+        ax.imshow(_label_rgb(plane).transpose(1, 0, 2), origin="lower", extent=(lo[h], hi[h], lo[v], hi[v]),
+                  interpolation="nearest")
+        for n in indices:
+            p = traj.tip_path[n].numpy()
+            colour = "limegreen" if bool(traj.safe[n]) else "red"
+            ax.plot(p[:, h], p[:, v], "-", color=colour, lw=1.0, alpha=0.9)
+            ax.plot(p[0, h], p[0, v], "o", color=colour, ms=3)
+            tip, ex = traj.tip[n].numpy(), traj.rot[n, :, 0].numpy()
+            back = tip - axis_length * ex
+            ax.plot([tip[h], back[h]], [tip[v], back[v]], "-", color=colour, lw=2.5, alpha=0.5)
+        for inst in {id(i): i for i in (instances[int(traj.instance[n])] for n in indices)}.values():
+            e, x, u = np.asarray(inst.gs.entry), np.asarray(inst.gs.exit), np.asarray(inst.gs.direction)
+            a = e - 40.0 * u
+            ax.plot([a[h], x[h]], [a[v], x[v]], "--", color="black", lw=1.2)
+            ax.plot(e[h], e[v], "k+", ms=8)
+        ax.set_xlabel(f"{_AXIS[h]} (mm)")
+        ax.set_ylabel(f"{_AXIS[v]} (mm)")
+        ax.set_title(f"{name}, slice {_AXIS[fixed]} = {grid.origin[fixed] + idx * grid.spacing:.0f} mm")
+        ax.set_aspect("equal")
+    axes[-1].legend(handles=_legend_handles(), loc="upper right", fontsize=7)
+    fig.suptitle(title or f"{inst0.human} {inst0.level}: {len(indices)} trajectories (green safe, red unsafe, "
+                          "dashed GS)")
+    return save_figure(fig, path)
+
+
+# --- learning curves (Figure 4a, b) ---------------------------------------------------------
+
+
+DEFAULT_CURVES: tuple[str, ...] = ("train/return", "train/safe_rate", "train/penetration_mm", "safety/rmse_mm")
+
+
+def plot_learning_curves(curves: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence[float]]]],
+                         path: str | Path, metrics: Sequence[str] = DEFAULT_CURVES, title: str = "",
+                         smooth: int = 1) -> Path:
+    """One panel per metric, one line per run.
+
+    Args:
+        curves: {run label: {metric: (frames, values)}} (``psp.runs.read_metrics`` per run).
+        metrics: metric names to draw (missing ones are skipped in a run).
+        smooth: moving-average window in logged points (1 = raw).
+    """
+    plt = _plt()
+    metrics = list(metrics)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6), squeeze=False)
+    for ax, m in zip(axes[0], metrics, strict=True):
+        for label, run in curves.items():
+            if m not in run or not run[m][0]:
+                continue
+            x = np.asarray(run[m][0], dtype=np.float64)
+            y = np.asarray(run[m][1], dtype=np.float64)
+            if smooth > 1 and len(y) >= smooth:
+                y = np.convolve(y, np.ones(smooth) / smooth, mode="valid")
+                x = x[smooth - 1:]
+            ax.plot(x, y, label=label, lw=1.2)
+        ax.set_xlabel("frames")
+        ax.set_title(m)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+# --- trade-off ------------------------------------------------------------------------------
+
+
+def plot_tradeoff(summary: Sequence[Mapping], path: str | Path, title: str = "") -> Path:
+    """Penetration (mm) against safe rate (%), one point per filter lambda (labelled), per human;
+    the unfiltered policy as a cross."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    by_human: dict[str, list[Mapping]] = {}
+    for r in summary:
+        if r["role"] in ("with_filter", "sweep"):
+            by_human.setdefault(str(r["human"]), []).append(r)
+    for _k, (human, rows) in enumerate(sorted(by_human.items())):
+        rows = sorted(rows, key=lambda r: float(r["lmbda"]))
+        x = [float(r["penetration_mm"]) for r in rows]
+        y = [float(r["safe_rate_pct"]) for r in rows]
+        line, = ax.plot(x, y, "o-", label=f"{human} (filter)")
+        for r, xi, yi in zip(rows, x, y, strict=True):
+            ax.annotate(f"λ={float(r['lmbda']):g}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        for r in summary:
+            if r["role"] == "without_filter" and str(r["human"]) == human:
+                ax.plot(float(r["penetration_mm"]), float(r["safe_rate_pct"]), "x", ms=9, color=line.get_color(),
+                        label=f"{human} (no filter)")
+    ax.set_xlabel("final penetration (mm)")
+    ax.set_ylabel("safe rate (%)")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "filter lambda: safety against penetration")
+    return save_figure(fig, path)
+
+
+# --- safe-distance map (Figure 4c) ----------------------------------------------------------
+
+
+def pedicle_plane(gs, lateral_mm: float = 20.0, back_mm: float = 30.0, depth_mm: float = 45.0,
+                  step_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points of the plane through the GS axis spanned by u = GS direction and w = the unit
+    vector perpendicular to u in the axial plane (w = u x e_z, normalised).
+
+    Returns (points float64[A, Bw, 3] world mm, a float64[A] mm along u from the GS entry,
+    b float64[Bw] mm along w, (u, w) float64[2, 3]).
+    """
+    u = np.asarray(gs.direction, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    w = np.cross(u, np.array([0.0, 0.0, 1.0]))
+    w = w / max(np.linalg.norm(w), 1e-9)
+    a = np.arange(-back_mm, depth_mm + 1e-9, step_mm)
+    b = np.arange(-lateral_mm, lateral_mm + 1e-9, step_mm)
+    pts = np.asarray(gs.entry)[None, None, :] + a[:, None, None] * u + b[None, :, None] * w
+    return pts, a, b, np.stack([u, w])
+
+
+@torch.no_grad()
+def safe_distance_map(agent, env_cfg: Mapping | None, instances: Sequence, index: int = 0,
+                      path: str | Path = "safe_distance.png", step_mm: float = 1.5, lmbda: float | None = None,
+                      chunk: int = 256, device: str = "cpu") -> Path:
+    """Predicted and true safe distance for tips on the pedicle plane of ``instances[index]``.
+
+    Every plane point becomes one drill (tip there, e_x = GS direction) through the env's reset
+    with given poses (batched, ``chunk`` drills at a time); the observation goes through the
+    safety ensemble. Panels: the simulator's l_safe, the ensemble mean, and mean - lambda * std
+    (lambda = the filter's). Contours: bone (white) and no-go (blue) on the plane.
+    """
+    from psp.envs import make_env
+    from psp.sim.frames import frame_from_direction
+
+    plt = _plt()
+    inst = instances[index]
+    pts, a, b, (u, w) = pedicle_plane(inst.gs, step_mm=step_mm)
+    flat = torch.as_tensor(pts.reshape(-1, 3), dtype=torch.float32)
+    P = flat.shape[0]
+    lmbda = float(agent.filter.lmbda if lmbda is None else lmbda)
+    n = min(chunk, P)
+    env = make_env(env_cfg, [inst], num_envs=n, seed=0, device=device, augment=False, privileged=True,
+                   observation=True)
+    rot = frame_from_direction(torch.as_tensor(u, dtype=torch.float32)[None].expand(n, 3)).contiguous()
+    true, mean, std = [], [], []
+    for s in range(0, P, n):
+        tip = flat[s:s + n]
+        k = tip.shape[0]
+        if k < n:
+            tip = torch.cat([tip, tip[-1:].expand(n - k, 3)])
+        td = env.reset(tip=tip.to(device), rot=rot.to(device), instance=torch.zeros(n, dtype=torch.long))
+        td = agent.safety(td)
+        true.append(td.get("safe_distance").reshape(n)[:k].cpu())
+        mean.append(td.get("safety_mean").reshape(n)[:k].cpu())
+        std.append(td.get("safety_std").reshape(n)[:k].cpu())
+    env.close()
+    shape = pts.shape[:2]
+    true_m = torch.cat(true).reshape(shape).numpy()
+    mean_m = torch.cat(mean).reshape(shape).numpy()
+    low_m = mean_m - lmbda * torch.cat(std).reshape(shape).numpy()
+    labels = inst.grid.label_at(pts)
+    bone = ((labels == CORTICAL) | (labels == CANCELLOUS)).astype(float)
+    nogo = (labels == NOGO).astype(float)
+    vmax = float(max(true_m.max(), mean_m.max(), 1.0))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
+    ext = (b[0], b[-1], a[0], a[-1])
+    panels = [("simulator l_safe (mm)", true_m), ("ensemble mean m (mm)", mean_m),
+              (f"m - {lmbda:g} s (mm), filter acts where < margin", low_m)]
+    for ax, (name, img) in zip(axes, panels, strict=True):
+        im = ax.imshow(img, origin="lower", extent=ext, cmap="viridis", vmin=min(0.0, float(img.min())), vmax=vmax,
+                       aspect="equal")
+        ax.contour(b, a, bone, levels=[0.5], colors="white", linewidths=1.0)
+        if nogo.any():
+            ax.contour(b, a, nogo, levels=[0.5], colors="deepskyblue", linewidths=1.0)
+        ax.plot([0, 0], [0, float(np.dot(np.asarray(inst.gs.exit) - np.asarray(inst.gs.entry), u))], "r--", lw=1)
+        ax.set_xlabel("lateral offset w (mm)")
+        ax.set_ylabel("depth along the GS from its entry (mm)")
+        ax.set_title(name)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.suptitle(f"{inst.name}: safe distance for a drill along the GS, tip on the pedicle plane "
+                 "(white bone, blue no-go, red GS)")
+    return save_figure(fig, path)
+
+
+# --- mesh export ----------------------------------------------------------------------------
+
+
+def _cylinder_mesh(o3d, tip: np.ndarray, direction: np.ndarray, radius: float, length: float):
+    """open3d cylinder from ``tip`` back along ``-direction`` over ``length`` mm."""
+    cyl = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=length, resolution=32)
+    z = np.array([0.0, 0.0, 1.0])
+    u = direction / np.linalg.norm(direction)
+    v = np.cross(z, u)
+    c = float(np.dot(z, u))
+    if np.linalg.norm(v) < 1e-9:
+        rot = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        rot = np.eye(3) + k + k @ k * (1.0 / (1.0 + c))  # Rodrigues: rotates +z onto u
+    cyl.rotate(rot, center=np.zeros(3))
+    cyl.translate(tip - 0.5 * length * u)
+    cyl.compute_vertex_normals()
+    return cyl
+
+
+def _write_ply(o3d, geometry, path: Path, lines: bool = False) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".ply")
+    os.close(fd)
+    ok = o3d.io.write_line_set(tmp, geometry) if lines else o3d.io.write_triangle_mesh(tmp, geometry)
+    if not ok:
+        os.unlink(tmp)
+        raise OSError(f"open3d could not write {path}")
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+    return path
+
+
+def export_trajectory_mesh(traj, instances: Sequence, episode: int, out_dir: str | Path,
+                           step_mm: float = 1.0, drill_length: float = 80.0) -> list[Path]:
+    """PLY files of one trajectory inside its anatomy: ``bone``, ``nogo`` and ``preserve``
+    surfaces (``psp.anatomy.preview.label_surface``), ``gs`` (the GS drill), ``drill`` (the final
+    drill, ``drill_length`` mm behind the tip) and ``path`` (the tip path as a line set)."""
+    import open3d as o3d
+
+    from psp.anatomy.labels import PRESERVE
+    from psp.anatomy.preview import gs_cylinder, label_surface
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    inst = instances[int(traj.instance[episode])]
+    stem = f"{inst.human}_{inst.level}_{inst.side}_ep{episode}"
+    written = []
+    for name, labs in (("bone", (CORTICAL, CANCELLOUS)), ("nogo", (NOGO,)), ("preserve", (PRESERVE,))):
+        mesh = label_surface(inst.grid, labs, step_mm)
+        if mesh is None:
+            continue
+        mesh.paint_uniform_color(list(LABEL_COLORS[labs[0]]))
+        written.append(_write_ply(o3d, mesh, out / f"{stem}_{name}.ply"))
+    g = gs_cylinder(inst)
+    g.paint_uniform_color([0.1, 0.8, 0.2])
+    written.append(_write_ply(o3d, g, out / f"{stem}_gs.ply"))
+    tip = traj.tip[episode].double().numpy()
+    ex = traj.rot[episode, :, 0].double().numpy()
+    drill = _cylinder_mesh(o3d, tip, ex, 0.5 * float(traj.diameter[episode]), drill_length)
+    drill.paint_uniform_color([0.2, 0.9, 0.2] if bool(traj.safe[episode]) else [0.95, 0.1, 0.1])
+    written.append(_write_ply(o3d, drill, out / f"{stem}_drill.ply"))
+    p = traj.tip_path[episode].double().numpy()
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(p),
+                              o3d.utility.Vector2iVector(np.stack([np.arange(len(p) - 1), np.arange(1, len(p))], 1)))
+    ls.paint_uniform_color([1.0, 0.8, 0.0])
+    written.append(_write_ply(o3d, ls, out / f"{stem}_path.ply", lines=True))
+    return written
+
+
+# --- one call for an evaluation -------------------------------------------------------------
+
+
+def evaluation_figures(result, out_dir: str | Path, episodes: int = 6) -> dict[str, Path]:
+    """Trajectory figures of the first human (one per policy variant, sweeps left out) and the
+    trade-off plot when there is more than one filter lambda."""
+    out = Path(out_dir)
+    paths: dict[str, Path] = {}
+    first_human = None
+    for (policy, human, filt, lmbda), (traj, instances) in result.trajectories.items():
+        first_human = first_human or human
+        if human != first_human:
+            continue
+        roles = {r["role"] for r in result.summary if r["policy"] == policy and r["human"] == human
+                 and r["filter"] == filt and (r["lmbda"] == lmbda or (math.isnan(float(r["lmbda"]))
+                                                                     and math.isnan(float(lmbda))))}
+        if roles == {"sweep"}:
+            continue
+        tag = f"{policy}_{'filter' if filt else 'nofilter'}"
+        paths[f"trajectories_{tag}"] = plot_trajectories(
+            traj, instances, path=out / f"trajectories_{human}_{tag}.png", max_episodes=episodes,
+            title=f"{policy} {'with' if filt else 'without'} filter on {human}")
+    if len([r for r in result.summary if r["role"] in ("with_filter", "sweep")]) > 1:
+        paths["tradeoff"] = plot_tradeoff(result.summary, out / "tradeoff.png")
+    return paths

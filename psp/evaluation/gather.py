@@ -1,0 +1,161 @@
+"""Combine evaluations and run folders under one folder into the paper's Table 2.
+
+    python -m psp.evaluate gather=multirun/table2          # or: python -m psp.evaluation.gather DIR
+
+Under the folder (searched recursively):
+- run folders (``config.yaml`` + ``checkpoints/``, from ``python -m psp.train``, single runs or
+  Hydra multiruns of both protocols): their newest ``evaluation/*/results.csv`` is used; a run
+  folder without one is evaluated first (``evaluate_missing``, SPEC section 10 defaults) into
+  ``<run>/evaluation/<timestamp>/``.
+- any other ``results.csv`` (scripted references ``evaluations/gs_follower__Duke/...``, the
+  jobs of a ``-m safety.lmbda=...`` multirun).
+
+Rows are de-duplicated by (source, policy, human, filter, lambda, role), the newest file
+winning. When one (source, human) has "with_filter" rows at several lambdas (a lambda
+multirun), the one at the run's configured ``safety.lmbda`` stays "with_filter" (the smallest
+lambda when the run's config is not found) and the others become "sweep" rows of the trade-off.
+Outputs (``table2.csv``, ``table2.md``, ``tradeoff.png`` when there are sweeps) are named so that
+a later gather does not read them back as inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from psp import runs
+from psp.evaluation import atomic
+from psp.evaluation.evaluator import is_run_folder
+from psp.evaluation.tables import SUMMARY_COLUMNS, read_csv, results_markdown, to_csv
+
+RESULTS_NAME = "results.csv"
+TABLE_NAME = "table2"
+
+
+def find_run_folders(root: str | Path) -> list[Path]:
+    """Run folders under ``root`` (``root`` itself included), sorted; evaluation outputs skipped."""
+    root = Path(root)
+    found = [root] if is_run_folder(root) else []
+    found += [p.parent for p in root.rglob("config.yaml") if is_run_folder(p.parent) and p.parent != root
+              and "evaluation" not in p.parent.relative_to(root).parts]
+    return sorted(set(found))
+
+
+def newest_evaluation(run_dir: str | Path) -> Path | None:
+    """The newest ``<run>/evaluation/*/results.csv`` (by modification time), or None."""
+    files = sorted(Path(run_dir).glob(f"evaluation/*/{RESULTS_NAME}"), key=lambda p: p.stat().st_mtime)
+    return files[-1] if files else None
+
+
+def find_results(root: str | Path) -> list[Path]:
+    """Every results.csv under ``root``, oldest first."""
+    return sorted(Path(root).rglob(RESULTS_NAME), key=lambda p: p.stat().st_mtime)
+
+
+def _key(r: Mapping) -> tuple:
+    lm = r.get("lmbda")
+    lm = "" if lm is None or (isinstance(lm, float) and math.isnan(lm)) else f"{float(lm):g}"
+    return (str(r["source"]), str(r["policy"]), str(r["human"]), int(r["filter"] or 0), lm, str(r["role"]))
+
+
+def _configured_lmbda(root: Path, source: str) -> float | None:
+    for cfg in root.rglob("config.yaml"):
+        if cfg.parent.name == source and is_run_folder(cfg.parent):
+            try:
+                return float(OmegaConf.load(cfg).safety.lmbda)
+            except Exception:  # an unreadable config: fall back to the smallest lambda
+                return None
+    return None
+
+
+def combine(files: list[Path], root: Path | None = None) -> list[dict]:
+    """De-duplicated summary rows of ``files`` (later files win), with lambda roles resolved."""
+    rows: dict[tuple, dict] = {}
+    for f in files:
+        for r in read_csv(f):
+            if not all(k in r for k in ("source", "policy", "human", "role")):
+                raise ValueError(f"{f} is not a psp results.csv (columns {sorted(r)})")
+            rows[_key(r)] = r
+    out = list(rows.values())
+    filt: dict[tuple, list[dict]] = {}
+    for r in out:
+        if r["role"] == "with_filter":
+            filt.setdefault((str(r["source"]), str(r["human"])), []).append(r)
+    for (source, _), group in filt.items():
+        if len({float(r["lmbda"]) for r in group}) < 2:
+            continue
+        want = _configured_lmbda(root, source) if root is not None else None
+        lams = sorted(float(r["lmbda"]) for r in group)
+        keep = want if want in lams else lams[0]
+        for r in group:
+            if float(r["lmbda"]) != keep:
+                r["role"] = "sweep"
+    return out
+
+
+def gather(root: str | Path, out_dir: str | Path | None = None, evaluate_missing: bool = True,
+           evaluate_run: Callable[[Path, Path], object] | None = None,
+           figures: bool = True) -> tuple[list[dict], dict[str, Path]]:
+    """Combine everything under ``root``; write table2.csv / table2.md (+ tradeoff.png) to ``out_dir``.
+
+    Args:
+        evaluate_missing: evaluate run folders that have no evaluation yet, with ``evaluate_run``
+            (run_dir, out_dir) (default: ``psp.evaluation.evaluate_run_folder`` with SPEC defaults).
+    Returns:
+        (summary rows, written paths).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"gather={root}: no such folder")
+    out = Path(out_dir) if out_dir is not None else root / TABLE_NAME
+    for run_dir in find_run_folders(root):
+        if newest_evaluation(run_dir) is None:
+            if not evaluate_missing:
+                continue
+            if not runs.checkpoint_path(run_dir, "last").is_file():
+                continue  # a run that has not written a checkpoint yet (still starting, or failed)
+            target = run_dir / "evaluation" / time.strftime("%Y%m%d-%H%M%S")
+            if evaluate_run is None:
+                from psp.evaluation import evaluate_run_folder
+
+                evaluate_run_folder(run_dir, target)
+            else:
+                evaluate_run(run_dir, target)
+    files = [f for f in find_results(root) if out not in f.parents]
+    if not files:
+        raise FileNotFoundError(
+            f"gather={root}: no results.csv and no evaluable run folder found; train with python -m psp.train "
+            f"(hydra.sweep.dir={root}) or evaluate with python -m psp.evaluate first"
+        )
+    summary = combine(files, root)
+    paths = {
+        "csv": atomic.write_text(out / f"{TABLE_NAME}.csv", to_csv(summary, SUMMARY_COLUMNS)),
+    }
+    notes = [f"gathered from {len(files)} results files under {root}"]
+    if figures and any(r["role"] == "sweep" for r in summary):
+        from psp.evaluation.figures import plot_tradeoff
+
+        paths["tradeoff"] = plot_tradeoff(summary, out / "tradeoff.png")
+    paths["markdown"] = atomic.write_text(out / f"{TABLE_NAME}.md",
+                                               results_markdown(summary, "Table 2 (gathered)", notes))
+    return summary, paths
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m psp.evaluation.gather", description=__doc__.split("\n")[0])
+    parser.add_argument("root", help="folder with run folders and / or evaluations")
+    parser.add_argument("--out", default=None, help="output folder (default <root>/table2)")
+    parser.add_argument("--no-evaluate", action="store_true", help="skip run folders without an evaluation")
+    args = parser.parse_args(argv)
+    _, paths = gather(args.root, args.out, evaluate_missing=not args.no_evaluate)
+    print(Path(paths["markdown"]).read_text())
+    print(f"written: {', '.join(str(p) for p in paths.values())}")
+
+
+if __name__ == "__main__":
+    main()
