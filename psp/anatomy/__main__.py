@@ -3,6 +3,9 @@
     python -m psp.anatomy report [--humans Duke Ella] [--levels L1 L3] [--spacing 0.5] [--json]
     python -m psp.anatomy preview --human Duke --level L3 [--out DIR] [--mesh]
     python -m psp.anatomy preview human=Duke level=L3          # key=value works for every option
+    python -m psp.anatomy report --nifti SEG.nii.gz [--ct CT.nii.gz] [--label-map totalsegmentator_v1] --json
+    python -m psp.anatomy report --mesh-dir DIR [--units m] [--axes x:anterior,y:left,z:superior] --json
+    python -m psp.anatomy preview --nifti SEG.nii.gz --ct CT.nii.gz --level L3   (or --mesh-dir DIR --level L3)
 
 Where the anatomy comes from is decided in one place, ``load_anatomy``; a new source (NIfTI,
 label map, meshes) adds its options in ``add_source_args`` and a branch there.
@@ -32,7 +35,8 @@ def add_source_args(p: argparse.ArgumentParser, single: bool = False) -> None:
     """Options that choose the anatomy (synthetic humans today; imports plug in here)."""
     g = p.add_argument_group("anatomy source")
     if single:
-        g.add_argument("--human", required=True, help="synthetic human name or path to a human YAML file")
+        g.add_argument("--human", default=None,
+                       help="synthetic human name or path to a human YAML file (required unless --nifti/--mesh-dir)")
         g.add_argument("--level", required=True, choices=LEVELS, help="lumbar level")
     else:
         g.add_argument("--humans", nargs="+", default=None,
@@ -42,6 +46,17 @@ def add_source_args(p: argparse.ArgumentParser, single: bool = False) -> None:
     g.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     g.add_argument("--no-cache", action="store_true", help="neither read nor write the on-disk caches")
     g.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    # imported anatomy (psp.anatomy.sources.load_anatomy; human = the file's stem / the folder's name)
+    r = p.add_argument_group("imported anatomy (docs/real_anatomy.md)")
+    r.add_argument("--nifti", default=None, help="NIfTI label map of a patient (e.g. TotalSegmentator output)")
+    r.add_argument("--ct", default=None, help="the CT it was made from (skin); without it a label envelope")
+    r.add_argument("--label-map", default="totalsegmentator_v1",
+                   help="label map preset (totalsegmentator_v1, totalsegmentator_v2) or YAML file")
+    r.add_argument("--mesh-dir", default=None, help="folder of closed vertebra meshes named by level (L3.ply, ...)")
+    r.add_argument("--units", default=None, choices=("mm", "cm", "m"), help="mesh units (default: inferred)")
+    r.add_argument("--axes", default="x:anterior,y:left,z:superior", help="mesh axis directions")
+    r.add_argument("--tissue-human", default="Duke",
+                   help="synthetic human whose soft-tissue parameters wrap the meshes (default Duke)")
 
 
 def load_anatomy(args: argparse.Namespace) -> list[VertebraAnatomy]:
@@ -50,6 +65,10 @@ def load_anatomy(args: argparse.Namespace) -> list[VertebraAnatomy]:
 
     if not args.spacing > 0:
         raise ValueError(f"--spacing must be > 0 mm, got {args.spacing}")
+    if args.nifti or args.mesh_dir:
+        return _imported_anatomy(args)
+    if hasattr(args, "human") and args.human is None:
+        raise ValueError("preview needs --human (a synthetic human) or --nifti / --mesh-dir (imported anatomy)")
     if hasattr(args, "human"):
         humans, levels = [args.human], [args.level]
     else:
@@ -58,11 +77,36 @@ def load_anatomy(args: argparse.Namespace) -> list[VertebraAnatomy]:
                               cache=not args.no_cache)
 
 
+def _imported_anatomy(args: argparse.Namespace) -> list[VertebraAnatomy]:
+    """--nifti / --mesh-dir through psp.anatomy.sources.load_anatomy."""
+    from psp.anatomy.sources import load_anatomy as load_source
+
+    if args.nifti and args.mesh_dir:
+        raise ValueError("give --nifti or --mesh-dir, not both")
+    levels = [args.level] if hasattr(args, "level") else _split_names(args.levels)
+    if args.nifti:
+        return load_source("nifti", path=args.nifti, ct_path=args.ct, label_map=args.label_map,
+                           spacing=args.spacing, levels=levels)
+    return load_source("mesh", path=args.mesh_dir, units=args.units, axes=args.axes, human=args.tissue_human,
+                       spacing=args.spacing, levels=levels)
+
+
 def plan(args: argparse.Namespace, anatomies: Sequence[VertebraAnatomy]) -> list[Instance]:
     from psp.anatomy.library import instances_from_anatomy
     from psp.anatomy.planner import GoldStandardPlanner
 
-    return instances_from_anatomy(anatomies, planner=GoldStandardPlanner(cache_dir="" if args.no_cache else None))
+    planner = GoldStandardPlanner(cache_dir="" if args.no_cache else None)
+    if not (args.nifti or args.mesh_dir):
+        return instances_from_anatomy(anatomies, planner=planner)
+    out: list[Instance] = []  # imported anatomy: a vertebra the planner cannot use is reported, not fatal
+    for anat in anatomies:
+        try:
+            out.extend(instances_from_anatomy([anat], planner=planner))
+        except ValueError as e:
+            print(f"warning: {anat.human} {anat.level} skipped: {e}", file=sys.stderr)
+    if not out:
+        raise ValueError("the planner found no gold standard in any imported vertebra (see the warnings above)")
+    return out
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -104,7 +148,8 @@ def cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
-_KEYVAL_OPTIONS = {"humans", "human", "levels", "level", "spacing", "seed", "out", "threads", "mesh_step"}
+_KEYVAL_OPTIONS = {"humans", "human", "levels", "level", "spacing", "seed", "out", "threads", "mesh_step",
+                   "nifti", "ct", "label_map", "mesh_dir", "units", "axes", "tissue_human"}
 
 
 def normalize_argv(argv: Sequence[str]) -> list[str]:

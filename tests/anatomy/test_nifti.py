@@ -300,6 +300,16 @@ def test_split_vertebra_is_skipped_and_the_rest_loads(tmp_path):
         load_nifti_anatomy(seg2, "totalsegmentator_v1", None, spacing=2.0)
 
 
+def test_vertebra_cut_by_the_field_of_view_is_skipped(synth_files, tmp_path):
+    _, _, lab = synth_files
+    both = np.zeros((40, 46, 30), np.int16)
+    both[:, :, :20] = lab
+    both[:, :, 20:][lab[:, :, :10] == L1] = 21  # the lower half of a second ring, cut by the top slice
+    with pytest.warns(AnatomyImportWarning, match=r"L2 \(label 21\): its mask touches the image border"):
+        out = load_nifti_anatomy(write(tmp_path / "cut.nii.gz", both), "totalsegmentator_v1", None, spacing=2.0)
+    assert [v.level for v in out] == ["L1"]
+
+
 def test_ct_on_another_grid(synth_files, tmp_path):
     seg, _, lab = synth_files
     ct = body_ct(lab)
@@ -443,3 +453,39 @@ def test_totalsegmentator_l5_gold_standard_is_plausible(ts_v1):
 
     (l5,) = [v for v in ts_v1 if v.level == "L5"]
     assert check_plausible_gs(plan_instances(l5, cache_dir="")) == []
+
+
+# ----------------------------------------------------------------------------- one entry point
+
+def test_load_anatomy_dispatches_to_the_importer(synth_files):
+    from psp.anatomy.sources import load_anatomy
+
+    seg, ct, _ = synth_files
+    (va,) = load_anatomy("nifti", path=str(seg), ct_path=str(ct), spacing=2.0)
+    assert va.level == "L1" and va.meta["source"] == "nifti" and va.grid.spacing == 2.0
+    (vb,) = load_anatomy("nifti", seg_path=seg, ct_path=ct, spacing=2.0)
+    assert (vb.grid.labels == va.grid.labels).all()
+    with pytest.raises(ValueError, match="exactly one of path, seg_path"):
+        load_anatomy("nifti", path=seg, seg_path=seg)
+    with pytest.raises(ValueError, match="unknown anatomy source 'dicom'"):
+        load_anatomy("dicom", path=seg)
+    with pytest.raises(ValueError, match="needs human="):
+        load_anatomy("synthetic")
+
+
+def test_cli_report_on_a_label_map(synth_files, tmp_path, capsys):
+    import json
+
+    from psp.anatomy.__main__ import main
+
+    seg, ct, _ = synth_files
+    rc = main(["report", "--nifti", str(seg), "--ct", str(ct), "--spacing", "2", "--no-cache", "--json"])
+    rows = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert [(r["human"], r["level"], r["side"]) for r in rows] == [("ring_seg", "L1", "left"), ("ring_seg", "L1", "right")]
+    assert all(r["pw_mm"] > 0 and r["d_mm"] > 0 for r in rows)
+    # an importer error is a clean exit code 2 with the message
+    p = tmp_path / "seg.nii.gz"
+    p.write_text("not an image")
+    assert main(["report", "--nifti", str(p), "--no-cache"]) == 2
+    assert "could not be read as a NIfTI image" in capsys.readouterr().err
