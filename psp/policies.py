@@ -23,7 +23,8 @@ by these rules, highest priority first (s = the motion scale row of the tip's re
    reduces the largest error relative to its step; rotations first (they turn about the tip,
    so they do not move it off the line).
 4. forward when the remaining depth to the GS exit r >= s_x + ``depth_margin`` and the safe
-   distance >= s_x + ``safe_margin_mm``.
+   distance >= s_x + ``safe_margin_mm`` (and, in soft tissue close to the GS entry, the
+   lateral error is under ``fine_deadband`` of a side step: see ``approach_mm``).
 5. otherwise no movement. Rules 1 and 4 hold the tip in the band r in [depth_margin,
    depth_margin + s_x] against the motion noise (a plain "no move" would drift).
 
@@ -99,11 +100,16 @@ class GSFollowerPolicy(TensorDictModuleBase):
         backoff_safe_mm: back out when the safe distance falls below this.
         backoff_lateral_mm, backoff_angle: in soft tissue, back out to the air when the tip is
             further than this off the GS line (mm) or the axis further off its direction (rad).
+        approach_mm, fine_deadband: in soft tissue within one forward step + ``approach_mm`` of
+            the GS entry, wait ("no move") instead of stepping forward while the lateral error
+            exceeds ``fine_deadband`` of the side step: the motion noise dithers it below that
+            (a side step would overshoot), so the drill enters bone closer to the GS line.
     """
 
     def __init__(self, motion_scale: Sequence[Sequence[float]] = MOTION_SCALE, deadband: float = 0.5,
                  depth_margin: float = 0.5, safe_margin_mm: float = 1.0, backoff_safe_mm: float = 0.5,
-                 backoff_lateral_mm: float = 2.0, backoff_angle: float = 0.05):
+                 backoff_lateral_mm: float = 2.0, backoff_angle: float = 0.05, approach_mm: float = 6.0,
+                 fine_deadband: float = 0.35):
         super().__init__()
         table = torch.as_tensor([list(r) for r in motion_scale], dtype=torch.float32)
         if table.shape != (4, 5):
@@ -115,6 +121,8 @@ class GSFollowerPolicy(TensorDictModuleBase):
         self.backoff_safe_mm = float(backoff_safe_mm)
         self.backoff_lateral_mm = float(backoff_lateral_mm)
         self.backoff_angle = float(backoff_angle)
+        self.approach_mm = float(approach_mm)
+        self.fine_deadband = float(fine_deadband)
         self.in_keys = list(GS_FOLLOWER_IN_KEYS)
         self.out_keys = ["action"]
 
@@ -169,6 +177,10 @@ class GSFollowerPolicy(TensorDictModuleBase):
 
         step_x = scale[:, 0]
         forward_ok = (depth >= step_x + self.depth_margin) & (l_safe >= step_x + self.safe_margin_mm)
+        # final approach: the last soft-tissue step before the bone freezes the lateral error
+        to_entry = ((entry - tip) * d).sum(-1)
+        approach = (region == REGION_SOFT) & (to_entry <= step_x + self.approach_mm)
+        forward_ok = forward_ok & ~(approach & (torch.maximum(r_y, r_z) > self.fine_deadband))
         lateral = w.norm(dim=-1)
         angle = torch.arccos(d_b[:, 0].clamp(-1.0, 1.0))
         off_in_soft = (region == REGION_SOFT) & ((lateral > self.backoff_lateral_mm) | (angle > self.backoff_angle))
