@@ -79,19 +79,25 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
                rows: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
                to_b: torch.Tensor, radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor,
                disks: torch.Tensor, h: float, num: int, drill_length: float, num_preserve: int,
-               damage: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+               rim: int = 0, margin: float = 1.0, damage: bool = True
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The drill's own slices 0 .. num - 1: counts and damage.
 
     Args:
         flat: uint8[V] padded labels.  ordinal: int32[V] preserve ordinal (num_preserve = none).
-        record: uint8[N_all * R] all damage records flat, R = bytes per drill.
+        record: uint8[N_all * B] all damage records flat, B = bytes per drill.
         scratch: int32[n_max * (num_preserve + 1)] filled with SCRATCH_FILL.
         rows: int64[n] record rows of these drills.
         tip_v: float[n, 3] padded voxel coordinates of the tip + 0.5.
         fx, fy, fz: float[n, 3] e_x, e_y, e_z in voxels per mm.
         to_b: float[n, 3, 3] voxel offset -> B frame, mm.
         radius: float[n].  dims: int64[n, 3] padded shapes.  offset: int64[n].
-        disks: float[P, C, 2].  h: mm.  num: slices (multiple of P).  drill_length: L.
+        disks: float[P, C, 2] (points ordered by radius).  h: mm.  num: slices (multiple of P).
+        drill_length: L.  num_preserve: P.
+        rim: disk points 0..rim-1 lie at least ``margin`` mm inside the wall for every drill of
+            this chunk, and a voxel centre is within ``margin`` of the sample in its voxel, so
+            for them only the axial part of the centre test can fail (and only within
+            ``margin`` of the tip or of the far end).
     Returns:
         (nogo, bone, cancellous) int32[n, num] and new damage voxels int64[n].
     """
@@ -104,32 +110,39 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
         return nogo, bone, can, torch.zeros(n, dtype=torch.int64, device=dev)
     npat, C = disks.shape[0], disks.shape[1]
     nb = num // npat
-    # the sample's voxel centre in B: (-tau, r u, r v) + to_b @ (centre - sample) [voxels], with
-    # centre - sample = floor(s) - (s - 0.5) per axis
-    qx = -tau[None, :, None]
-    qy = u[:, None].expand(n, nb, npat, C).reshape(n, num, C)
-    qz = v[:, None].expand(n, nb, npat, C).reshape(n, num, C)
+    # The sample's voxel centre in B: (-tau, r u, r v) + to_b @ (centre - sample) [voxels],
+    # centre - sample = floor(s) - (s - 0.5) per axis. Radial test on the rim points only.
+    cand = lab == PRESERVE
+    qy = u[:, None, :, rim:]  # [n, 1, P, C - rim], broadcast over slice blocks
+    qz = v[:, None, :, rim:]
     for a in range(3):
-        dlt = torch.floor(s[a]) - s[a] + 0.5
-        qx = qx + to_b[:, 0, a, None, None] * dlt
-        qy = qy + to_b[:, 1, a, None, None] * dlt
-        qz = qz + to_b[:, 2, a, None, None] * dlt
-    r2 = (radius * radius)[:, None, None]
-    cand = (lab == PRESERVE) & (qx <= 0) & (qx >= -drill_length) & (qy * qy + qz * qz <= r2)
-    o = torch.where(cand, ordinal[lin], torch.full_like(lin, num_preserve)).to(torch.int64)  # [n, num, C]
+        sa = s[a].view(n, nb, npat, C)[..., rim:]
+        dl = torch.floor(sa) - sa + 0.5
+        qy = qy + to_b[:, 1, a, None, None, None] * dl
+        qz = qz + to_b[:, 2, a, None, None, None] * dl
+    r2 = (radius * radius)[:, None, None, None]
+    cv = cand.view(n, nb, npat, C)
+    cv[..., rim:] &= qy * qy + qz * qz <= r2
+    # axial test where it can fail: slices within ``margin`` of the tip or of L
+    ends = [k for k in range(num) if k * h < margin or k * h > drill_length - margin]
+    ke = torch.tensor(ends, dtype=torch.int64, device=dev)
+    qx = -tau[ke][None, :, None]
+    for a in range(3):
+        se = s[a][:, ke]
+        qx = qx + to_b[:, 0, a, None, None] * (torch.floor(se) - se + 0.5)
+    cand[:, ke] &= (qx <= 0) & (qx >= -drill_length)
+    o = torch.where(cand, ordinal[lin], num_preserve).to(torch.int64)  # [n, num, C]
     bytes_per = (num_preserve + 8) // 8
     byte = (rows * bytes_per)[:, None, None] + (o >> 3)
     bit = (o & 7).to(torch.uint8)
-    old = (record[byte] >> bit) & 1
-    new = cand & (old == 0)
-    # one winner per (drill, voxel): smallest sample id
-    p1 = num_preserve + 1
-    slot = (torch.arange(n, device=dev) * p1)[:, None, None] + torch.where(new, o, torch.full_like(o, num_preserve))
+    new = cand & (((record[byte] >> bit) & 1) == 0)
+    # one winner per (drill, voxel): the smallest sample id
+    slot = (torch.arange(n, device=dev) * (num_preserve + 1))[:, None, None] + torch.where(new, o, num_preserve)
+    slot_f = slot.view(-1)
     sid = torch.arange(num * C, device=dev, dtype=torch.int32).view(1, num, C).expand(n, num, C)
-    slot_f, sid_f = slot.reshape(-1), sid.reshape(-1)
-    scratch.scatter_reduce_(0, slot_f, sid_f, reduce="amin")
+    scratch.scatter_reduce_(0, slot_f, sid.reshape(-1), reduce="amin")
     win = new & (scratch[slot_f].view(n, num, C) == sid)
     scratch.index_fill_(0, slot_f, SCRATCH_FILL)
     add = torch.where(win, torch.ones_like(bit) << bit, torch.zeros_like(bit))
-    record.index_put_((byte.reshape(-1),), add.reshape(-1), accumulate=True)
+    record.index_put_((byte.view(-1),), add.view(-1), accumulate=True)
     return nogo, bone, can, win.sum(dim=(1, 2), dtype=torch.int64)

@@ -140,6 +140,13 @@ class Simulator:
         self.num_disk = max(self.class_disk)
         self._class_of = torch.tensor(class_of, dtype=torch.int64)
         self._class_c = torch.tensor(self.class_disk, dtype=torch.int64)
+        # a voxel centre lies within half a voxel diagonal (scaled) of any sample in the voxel
+        self._margin = 0.5 * math.sqrt(3.0) * s * cfg.max_scale + 1e-4
+        self._rim = []
+        for ci, c in enumerate(self.class_disk):
+            r_min = min(d[i] for i in range(len(d)) if class_of[i] == ci) / 2.0
+            x = c * (1.0 - self._margin / r_min) ** 2 - 0.5 - 1e-6 if r_min > self._margin else -1.0
+            self._rim.append(max(0, math.floor(x) + 1))  # disk points 0..rim-1 are >= margin inside
         self._disks = []
         for c in self.class_disk:
             base = disk_pattern(c, dtype=torch.float64)
@@ -293,14 +300,14 @@ class Simulator:
             self._scratch = torch.full((need,), SCRATCH_FILL, dtype=torch.int32, device=dev)
         rec_flat = record.view(-1)
         for c, idx in groups:
-            disks = self._disks[c]
+            disks, rim = self._disks[c], self._rim[c]
             for rows in idx.split(ch):
                 args = (tip_v[rows], fx[rows], fy[rows], fz[rows])
                 r, dm, off = radius[rows], dims[rows], offset[rows]
                 na, ba = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA)
                 nd, bd, cd, dd = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch, rows, *args,
                                                 to_b[rows], r, dm, off, disks, self.h, SB,
-                                                self.config.drill_length, self.num_preserve)
+                                                self.config.drill_length, self.num_preserve, rim, self._margin)
                 nogo.index_copy_(0, rows, torch.cat([na, nd], dim=1))
                 bone.index_copy_(0, rows, torch.cat([ba, bd], dim=1))
                 can.index_copy_(0, rows, cd)
