@@ -15,24 +15,27 @@ Every resampling goes through this one affine map (nibabel's ``img.affine``: sfo
 qform), so RAS, LPS, PIR or oblique images give the same W anatomy, whether the patient was
 scanned supine or prone: W is defined by anatomical directions, not by gravity.
 
-Pipeline per level (all choices are arguments, defaults in brackets):
+Pipeline per level (all choices are arguments, defaults in brackets; docs/real_anatomy.md):
 1. The vertebra's mask is checked (one connected piece; fragments under ``min_fragment`` of
-   its volume are dropped; plausible size) and its internal holes filled.
-2. The grid box: the vertebra's W bounding box widened by ``margin_x_mm`` [30] left and right
-   (room for lateral skin entry points), ``margin_z_mm`` [6] up and down (half a disc),
-   ``margin_front_mm`` [30] in front (the great vessels), and back to ``air_mm`` [10] behind
-   the most posterior skin point over that box.
-3. Resampling to ``spacing`` [0.5 mm]: tissue labels by nearest neighbour; every bone mask
+   its volume are dropped; plausible size; not cut by the field of view) and its internal
+   holes filled.
+2. ``align`` [True]: the level's grid is turned about z onto the vertebra's mirror plane.
+3. The grid box: x at least ``half_width_mm`` [70] each side of the vertebra and
+   ``margin_x_mm`` [10] beyond it (room for lateral entry points), ``margin_z_mm`` [8] up and
+   down (the disc and a slab of each neighbour), ``margin_front_mm`` [50] in front (the great
+   vessels), and back to ``air_mm`` [20] behind the most posterior skin point over that box.
+4. Resampling to ``spacing`` [0.5 mm]: tissue labels by nearest neighbour; every bone mask
    (lumbar vertebrae and the map's other bones) smoothed by a Gaussian of ``smooth_vox``
    [0.5] source voxels, trilinearly interpolated and thresholded at 0.5, so coarse (3 mm)
    voxels do not give stair-case pedicles; a voxel claimed by two bones goes to the larger.
-4. Bone split into a cortical shell (``cortex_mm`` [1.0] by distance to the mask surface)
-   and cancellous core (``psp.anatomy.tissue.split_cortex``).
-5. The canal (no-go) is the hole of the vertebral ring, slice by slice
-   (``psp.anatomy.tissue.ring_canal``), plus the spinal-cord label if the map has one.
-6. The body: from the CT when given (HU > ``ct_threshold_hu`` [-500], table removed, holes
+5. The body: from the CT when given (HU > ``ct_threshold_hu`` [-500], table removed, holes
    filled), else the envelope of all labelled tissue dilated by ``envelope_mm`` [10].
    Inside the body, unlabelled or unlisted labels are free tissue; outside is air.
+6. ``psp.anatomy.tissue.assemble_level``: the canal (no-go) from the hole of the vertebral
+   ring (plus the spinal-cord label if the map has one), nerve roots [on], derived discs when
+   the map has none [on], the cortical shell (``cortex_mm`` [1.0]) and cancellous core, a
+   one-voxel joint between the target and touching bones, other bone farther than
+   ``far_bone_mm`` [15] from the target as no-go.
 Label precedence: air < free < preserve (muscle, discs) < no-go < bone.
 """
 
