@@ -65,22 +65,33 @@ def _sample(flat: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch
     return flat[lin], lin, tau, u, v, coords
 
 
+def _inner_bone(bone_mask: torch.Tensor, inner: torch.Tensor | None) -> torch.Tensor | None:
+    """int32[n, num]: bone samples among the inner disk points (wall-breach rule), or None."""
+    if inner is None:
+        return None
+    return (bone_mask & inner[:, None, :]).sum(-1, dtype=torch.int32)
+
+
 def ahead_pass(flat: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
                radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor, disks: torch.Tensor,
-               h: float, k_start: int, num: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-slice (no-go, bone) counts, int32[n, num], of the slices ahead of the tip."""
+               h: float, k_start: int, num: int, inner: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Per-slice (no-go, bone, inner bone) counts, int32[n, num], of the slices ahead of the tip.
+
+    ``inner``: bool[n, C] disk points at least ``wall_tolerance`` inside the wall (or None).
+    """
     lab, _, _, _, _, _ = _sample(flat, tip_v, fx, fy, fz, radius, k_start, num, dims, offset, disks, h, False)
     nogo = (lab == NOGO).sum(-1, dtype=torch.int32)
-    bone = ((lab == CORTICAL) | (lab == CANCELLOUS)).sum(-1, dtype=torch.int32)
-    return nogo, bone
+    bm = (lab == CORTICAL) | (lab == CANCELLOUS)
+    return nogo, bm.sum(-1, dtype=torch.int32), _inner_bone(bm, inner)
 
 
 def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, scratch: torch.Tensor,
                rows: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
                to_b: torch.Tensor, radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor,
                disks: torch.Tensor, h: float, num: int, drill_length: float, num_preserve: int,
-               rim: int = 0, margin: float = 1.0, damage: bool = True
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+               rim: int = 0, margin: float = 1.0, inner: torch.Tensor | None = None, damage: bool = True
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The drill's own slices 0 .. num - 1: counts and damage.
 
     Args:
@@ -98,16 +109,20 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
             this chunk, and a voxel centre is within ``margin`` of the sample in its voxel, so
             for them only the axial part of the centre test can fail (and only within
             ``margin`` of the tip or of the far end).
+        inner: bool[n, C] or None, as in ``ahead_pass``.
     Returns:
-        (nogo, bone, cancellous) int32[n, num] and new damage voxels int64[n].
+        (nogo, bone, cancellous) int32[n, num], new damage voxels int64[n], inner bone counts
+        int32[n, num] (None without ``inner``).
     """
     lab, lin, tau, u, v, s = _sample(flat, tip_v, fx, fy, fz, radius, 0, num, dims, offset, disks, h, damage)
     nogo = (lab == NOGO).sum(-1, dtype=torch.int32)
-    bone = ((lab == CORTICAL) | (lab == CANCELLOUS)).sum(-1, dtype=torch.int32)
+    bm = (lab == CORTICAL) | (lab == CANCELLOUS)
+    bone = bm.sum(-1, dtype=torch.int32)
     can = (lab == CANCELLOUS).sum(-1, dtype=torch.int32)
+    inner_bone = _inner_bone(bm, inner)
     n, dev = tip_v.shape[0], tip_v.device
     if not damage:
-        return nogo, bone, can, torch.zeros(n, dtype=torch.int64, device=dev)
+        return nogo, bone, can, torch.zeros(n, dtype=torch.int64, device=dev), inner_bone
     npat, C = disks.shape[0], disks.shape[1]
     nb = num // npat
     # The sample's voxel centre in B: (-tau, r u, r v) + to_b @ (centre - sample) [voxels],
@@ -145,4 +160,4 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
     scratch.index_fill_(0, slot_f, SCRATCH_FILL)
     add = torch.where(win, torch.ones_like(bit) << bit, torch.zeros_like(bit))
     record.index_put_((byte.view(-1),), add.view(-1), accumulate=True)
-    return nogo, bone, can, win.sum(dim=(1, 2), dtype=torch.int64)
+    return nogo, bone, can, win.sum(dim=(1, 2), dtype=torch.int64), inner_bone

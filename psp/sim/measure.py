@@ -56,10 +56,35 @@ def broke_through_counts(bone: torch.Tensor, num_disk: int | torch.Tensor, tip_e
     return (bone[:, 1:] > 0).any(dim=1) & tip_left_bone(bone[:, 0], num_disk, tip_exit_fraction)
 
 
+def wall_breached_counts(inner_bone: torch.Tensor, num_inner: torch.Tensor, entry_slices: torch.Tensor
+                         ) -> torch.Tensor:
+    """bool[N]: the optional Gertzbein-Robbins style rule (``SimConfig.wall_breach``).
+
+    The inner cylinder (radius d/2 - tolerance: ``num_inner`` of each slice's C points) must
+    lie in bone along the drill's bone segment: from the tip (slice 0) back to the bone entry,
+    the last slice whose inner disk touches bone, less ``entry_slices`` slices at the entry
+    (about one diameter: where an oblique entry leaves part of the wall outside by nature).
+    A slice of that stretch with an inner point outside bone means the wall left the bone by
+    more than the tolerance. inner_bone: int[N, S]; num_inner, entry_slices: int[N].
+    """
+    full = inner_bone >= num_inner.view(-1, 1)
+    idx = torch.arange(inner_bone.shape[1], device=inner_bone.device)
+    entry = torch.where(inner_bone > 0, idx, torch.full_like(idx, -1)).max(dim=1, keepdim=True).values
+    return (~full & (idx <= entry - entry_slices.view(-1, 1))).any(dim=1)
+
+
 def is_safe_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int | torch.Tensor,
-                   tip_exit_fraction: float = 0.0) -> torch.Tensor:
-    """bool[N]: safe = not (no-go contact or breakthrough). nogo, bone: int[N, S]."""
-    return ~(touches_nogo_counts(nogo) | broke_through_counts(bone, num_disk, tip_exit_fraction))
+                   tip_exit_fraction: float = 0.0, inner_bone: torch.Tensor | None = None,
+                   num_inner: torch.Tensor | None = None, entry_slices: torch.Tensor | None = None
+                   ) -> torch.Tensor:
+    """bool[N]: safe = not (no-go contact or breakthrough [or wall breach when inner_bone is given]).
+
+    nogo, bone (, inner_bone): int[N, S]; num_inner, entry_slices: int[N] (``wall_breached_counts``).
+    """
+    unsafe = touches_nogo_counts(nogo) | broke_through_counts(bone, num_disk, tip_exit_fraction)
+    if inner_bone is not None:
+        unsafe = unsafe | wall_breached_counts(inner_bone, num_inner, entry_slices)
+    return ~unsafe
 
 
 def _trapezoid(frac: torch.Tensor, axial_step: float) -> torch.Tensor:
@@ -81,7 +106,9 @@ def cancellous_length_counts(cancellous: torch.Tensor, num_disk: int | torch.Ten
 
 def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int | torch.Tensor, num_ahead: int,
                          num_back: int, axial_step: float, l_max: float,
-                         tip_exit_fraction: float = 0.0) -> torch.Tensor:
+                         tip_exit_fraction: float = 0.0, inner_bone: torch.Tensor | None = None,
+                         num_inner: torch.Tensor | None = None, entry_slices: torch.Tensor | None = None
+                         ) -> torch.Tensor:
     """l_safe (SPEC 5) from one extended cylinder: slices k = -K..S-1 (index j = k + K).
 
     Translating the drill forward by m slices (m = 0..K) makes slices [-m, S-1-m] its
@@ -89,6 +116,8 @@ def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int |
     [-m+1, S-1-m] while slice -m has left bone (the ``is_safe_counts`` rule). Returns
     float[N] mm: min(h * first unsafe m, l_max); 0 when the current pose (m = 0) is unsafe,
     l_max when no m <= K is unsafe. The true threshold lies in (l_safe - h, l_safe].
+
+    With ``inner_bone`` (int[N, K + S]) the wall-breach rule is applied to every translation too.
 
     Args:
         nogo, bone: int[N, K + S] per-slice counts.  num_disk: C.  num_ahead: K.  num_back: S.
@@ -107,6 +136,16 @@ def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int |
     shaft_bone = (cs_b[:, hi] - cs_b[:, lo + 1]) > 0
     tip_out = tip_left_bone(bone[:, lo], num_disk, tip_exit_fraction)
     unsafe = nogo_any | (shaft_bone & tip_out)
+    if inner_bone is not None:
+        # per translation: the bone entry ke = last slice <= hi - 1 whose inner disk touches bone;
+        # a breach is a non-full inner slice in [lo, ke - entry_slices]
+        full = inner_bone >= num_inner.view(-1, 1)
+        idx = torch.arange(J, device=nogo.device)
+        last = torch.cummax(torch.where(inner_bone > 0, idx, torch.full_like(idx, -1)), dim=1).values
+        cs_nf = torch.cat([zero, torch.cumsum((~full).int(), dim=1, dtype=torch.int32)], dim=1)
+        end = last[:, hi - 1] - entry_slices.view(-1, 1)  # [N, K+1] last slice of the checked stretch
+        nonfull = cs_nf.gather(1, (end + 1).clamp(min=0, max=J)) - cs_nf[:, lo]
+        unsafe = unsafe | ((end >= lo) & (nonfull > 0))
     any_unsafe = unsafe.any(dim=1)
     first = torch.argmax(unsafe.int(), dim=1)  # first True (0 if none)
     dist = (first.float() * axial_step).clamp(max=l_max)

@@ -292,6 +292,9 @@ class Simulator:
         KA, SB = self._ahead_p, self._back_p
         nogo = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
         bone = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
+        wall = self.config.wall_breach
+        inner_bone = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev) if wall else None
+        num_inner = torch.zeros(n, dtype=torch.int64, device=dev)
         can = torch.zeros(n, SB, dtype=torch.int32, device=dev)
         new_damage = torch.zeros(n, dtype=torch.int64, device=dev)
         ch = self.config.chunk
@@ -301,19 +304,30 @@ class Simulator:
         rec_flat = record.view(-1)
         for c, idx in groups:
             disks, rim = self._disks[c], self._rim[c]
+            unit_r = disks[0].norm(dim=-1)  # [C] radius of each disk point, unit disk
             for rows in idx.split(ch):
                 args = (tip_v[rows], fx[rows], fy[rows], fz[rows])
                 r, dm, off = radius[rows], dims[rows], offset[rows]
-                na, ba = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA)
-                nd, bd, cd, dd = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch, rows, *args,
-                                                to_b[rows], r, dm, off, disks, self.h, SB,
-                                                self.config.drill_length, self.num_preserve, rim, self._margin)
+                inner = None
+                if wall:  # points at least wall_tolerance inside the wall
+                    inner = unit_r[None, :] * r[:, None] <= r[:, None] - self.config.wall_tolerance
+                    num_inner.index_copy_(0, rows, inner.sum(-1))
+                na, ba, ia = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA, inner)
+                nd, bd, cd, dd, idr = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch, rows,
+                                                     *args, to_b[rows], r, dm, off, disks, self.h, SB,
+                                                     self.config.drill_length, self.num_preserve, rim,
+                                                     self._margin, inner)
                 nogo.index_copy_(0, rows, torch.cat([na, nd], dim=1))
                 bone.index_copy_(0, rows, torch.cat([ba, bd], dim=1))
+                if wall:
+                    inner_bone.index_copy_(0, rows, torch.cat([ia, idr], dim=1))
                 can.index_copy_(0, rows, cd)
                 new_damage.index_copy_(0, rows, dd)
         K, S = self.num_ahead, self.num_back
-        return {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S]}, new_damage
+        out = {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S]}
+        if wall:
+            out["inner_bone"], out["num_inner"] = inner_bone[:, KA - K: KA + S], num_inner
+        return out, new_damage
 
     def _measure(self, tip, rot, diameter, grid, scale, instance, record, groups):
         """Everything read off one pose: safe bool[N], penetration float[N] (mm), l_safe float[N]
@@ -323,9 +337,11 @@ class Simulator:
         C = self._class_c[self._class_of[instance]]  # samples per slice of each drill
         nogo, bone = cnt["nogo"], cnt["bone"]
         tef = self.config.tip_exit_fraction
-        safe = measure.is_safe_counts(nogo[:, K:], bone[:, K:], C, tef)
+        ib, ni = cnt.get("inner_bone"), cnt.get("num_inner")
+        ent = torch.ceil(diameter / self.h).to(torch.int64) if ib is not None else None  # one diameter
+        safe = measure.is_safe_counts(nogo[:, K:], bone[:, K:], C, tef, None if ib is None else ib[:, K:], ni, ent)
         penetration = measure.cancellous_length_counts(cnt["cancellous"], C, self.h)
-        l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef)
+        l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef, ib, ni, ent)
         a, b = self._voxel_map(grid, scale)
         tip_label = self._label_at(grid, a, b, tip)
         return safe, penetration, l_safe, tip_label, new_damage

@@ -152,3 +152,31 @@ def test_r_recover_pays_backing_out_of_an_unsafe_state(world):
     assert out["r_recover"].item() == -1.0
     state, out = step(sim, state, 10)  # no movement: neither
     assert out["r_recover"].item() == 0.0
+
+
+def test_wall_breach_rule():
+    # drill axis at x = 18.5 along the lateral cortex (bone x < 20): the wall reaches x = 21.69,
+    # 1.69 mm outside the bone. Tolerance 1 mm: inner radius 2.19 -> x = 20.69 > 20: breach once
+    # the bone segment is longer than one diameter (the entry allowance); tolerance 2 mm: inner
+    # radius 1.19 -> 19.69 < 20: no breach. Off by default: safe.
+    inst = slab_anatomy(d_mm=D)
+    tip = torch.tensor([[18.5, 75.3, 0.0], [18.5, 63.3, 0.0], [10.0, 75.3, 0.0]])
+    rot = frame_from_direction(torch.tensor([[0.0, 1.0, 0.0]])).expand(3, 3, 3)
+
+    def cost(**kw):
+        sim = Simulator(inst, SimConfig(observation=False, **kw))
+        _, out = sim.initial_state(3, torch.Generator().manual_seed(0), instance=torch.zeros(3, dtype=torch.int64),
+                                   tip=tip, rot=rot)
+        return out["cost"].tolist(), out["safe_distance"].tolist()
+
+    c, _ = cost()
+    assert c == [0.0, 0.0, 0.0]
+    c, ls = cost(wall_breach=True, wall_tolerance=1.0)
+    # 15 mm of bone behind the first tip (> one diameter 6.4 mm): breach; 3 mm behind the second: entry, not yet
+    assert c == [1.0, 0.0, 0.0]
+    # the second drill breaches once its bone segment exceeds the entry allowance of ceil(6.38 / 0.9) = 8
+    # slices: its bone entry is slice k = 3 (63.3 - 2.7 = 60.6 >= 60), so translated by m slices the
+    # stretch [-m, 3 - 8] is non-empty from m = 5: l_safe = 5 * 0.9 = 4.5
+    assert ls[1] == pytest.approx(4.5, abs=1e-4)
+    c, _ = cost(wall_breach=True, wall_tolerance=2.0)
+    assert c == [0.0, 0.0, 0.0]
