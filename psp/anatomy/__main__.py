@@ -110,15 +110,15 @@ def plan(args: argparse.Namespace, anatomies: Sequence[VertebraAnatomy]) -> list
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from psp.anatomy.report import format_report, markdown_table, report_rows
+    from psp.anatomy.report import format_report, json_rows, markdown_table, report_rows
 
     t0 = time.perf_counter()
     anat = load_anatomy(args)
     t1 = time.perf_counter()
-    rows = report_rows(plan(args, anat))
+    rows = report_rows(plan(args, anat), extra=True)
     t2 = time.perf_counter()
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print(json.dumps(json_rows(rows), indent=1))
     elif args.markdown:
         print(markdown_table(rows))
     else:

@@ -28,6 +28,9 @@ class GoldStandard:
         transverse_deg: medial convergence, angle of the direction in the axial (x-y) plane
             from straight anterior (+y), positive when it points toward the midline.
         sagittal_deg: angle in the sagittal (y-z) plane from the axial plane, positive cranial.
+        pedicle_axis: float64[3] unit axis of the PW cylinder (the pedicle's own axis, which
+            the literature's pedicle angles describe; the GS may pivot away from it inside
+            the pedicle toward a longer chord), or None when the source did not compute it.
     """
 
     entry: np.ndarray
@@ -39,6 +42,7 @@ class GoldStandard:
     ideal_damage_mm: float
     transverse_deg: float
     sagittal_deg: float
+    pedicle_axis: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

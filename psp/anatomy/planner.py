@@ -10,13 +10,15 @@ Definitions (all lengths mm, world frame W; ``u`` = unit drilling direction):
 * Bone = cortical or cancellous. The vertebra = the largest 6-connected bone component
   (neighbouring endplates in the grid are separate components).
 * Side: "left" = x > midline_x, "right" = x < midline_x.
-* Isthmus plane: the coronal plane y = y_i where the side's bone cross-section is smallest,
-  searched between the posterior arch (the posterior ``arch_fraction`` of the side's bone
-  volume) and the body centre (deepest point of the bone's distance transform). On a plateau
-  of near-equal areas (a straight pedicle) the middle of the plateau is taken; the bone must
-  widen again behind and in front of it (``narrowing_ratio``), or there is no pedicle.
-  Candidate axes pass through a lattice of points of the largest bone blob of that slice: the
-  pedicle.
+* Isthmus plane: the coronal plane y = y_i between the posterior arch (the posterior
+  ``arch_share`` of the side's bone volume) and the body centre (deepest point of the bone's
+  distance transform) where the side's bone cross-section is smallest among those with at
+  least ``narrowing_ratio`` times more bone somewhere behind and somewhere in front: the
+  bridge between arch and body. On a plateau of near-equal areas (a straight
+  pedicle) the middle of the plateau is taken. Where the bone does not narrow (a broad L5
+  pedicle merging with its transverse process, a smoothed mesh) the plane through the spinal
+  canal (the no-go beside the midline behind the body) is used: its sides are the pedicles.
+  Candidate axes pass through a lattice of points on the side's bone in that slice.
 * An axis is parametrised by its isthmus point p and direction u: x(s) = p + s u.
   u = (-sign sin(t) cos(a), cos(t) cos(a), sin(a)), sign = +1 left / -1 right, with
   t = transverse angle (medial convergence, from +y toward the midline) and
@@ -40,6 +42,7 @@ Definitions (all lengths mm, world frame W; ``u`` = unit drilling direction):
   would leave bone). ``tip_margin_mm`` pulls it back (default 0). It must reach s_body and,
   with ``exit_on_side`` (default), stay on the target side of the midline (SPEC 6 pays
   penetration only while the tip is on the target side).
+* Pedicle axis: the axis of the PW cylinder (``GoldStandard.pedicle_axis``).
 * GS = among axes whose exit exists, the one whose drill (tip at the exit, extending
   ``drill_length_mm`` back, which leaves the body) has the largest
   ``psp.sim.measure.cancellous_length``. Ideal penetration = that length, ideal damage =
@@ -75,7 +78,7 @@ import torch.nn.functional as F
 
 from psp.anatomy.grid import LabelGrid
 from psp.anatomy.instance import SIDES, GoldStandard, Instance, VertebraAnatomy
-from psp.anatomy.labels import CANCELLOUS, CORTICAL
+from psp.anatomy.labels import CANCELLOUS, CORTICAL, NOGO
 from psp.sim.cylinder import axial_ticks, cylinder_labels, disk_pattern, disk_size
 from psp.sim.frames import frame_from_direction
 from psp.sim.grids import GridBank
@@ -134,8 +137,8 @@ class PedicleRegion:
 
     Attributes:
         isthmus_y: y (mm, W) of the narrowest coronal bone slice of that side.
-        lattice: float64[P, 3] candidate axis points (mm) in the isthmus slice's pedicle blob.
-        blob_index: int64[Q, 2] (i_x, i_z) voxel indices of that blob in the isthmus slice.
+        lattice: float64[P, 3] candidate axis points (mm) on the side's bone in the isthmus slice.
+        blob_index: int64[Q, 2] (i_x, i_z) grid voxel indices of that bone in the isthmus slice.
         area_mm2: float64[Y] bone area (mm^2) of the side's vertebra per coronal slice at area_y.
         area_y: float64[Y] y (mm) of those slices.
         body_center: float64[3] mm, deepest point of the vertebra's bone (its body).
@@ -202,8 +205,26 @@ class _Prepared:
         self.cgrid = LabelGrid(self.bone.view(np.uint8), self.spacing, grid.index_to_world(self.bone_lo))
         ys = np.nonzero(core.any(axis=(0, 2)))[0] + self.bone_lo[1] + 2
         self.y_range = (float(grid.index_to_world([0, ys[0], 0])[1]), float(grid.index_to_world([0, ys[-1], 0])[1]))
+        self.canal_y = self._canal_y(labels)
         self.bank = GridBank([grid], device=self.device)
         self.grid_index = torch.zeros(1, dtype=torch.int64, device=self.device)
+
+    def _canal_y(self, labels: np.ndarray, half_width_mm: float = 12.0) -> float | None:
+        """Mean y (mm) of the no-go within ``half_width_mm`` of the midline, behind the body
+        centre and inside the vertebra's box (the spinal canal); None if there is none."""
+        g, mid = self.grid, float(self.anat.midline_x)
+        lo = np.maximum(self.bone_lo, 0)
+        hi = np.minimum(self.bone_lo + np.array(self.bone.shape), np.array(g.shape))
+        i0, i1 = (np.clip(g.world_to_index(np.array([[mid - half_width_mm, 0, 0], [mid + half_width_mm, 0, 0]]))[:, 0],
+                          lo[0], hi[0]))
+        j1 = int(np.clip(g.world_to_index(self.body_center)[1], lo[1], hi[1]))
+        box = labels[i0:i1 + 1, lo[1]:j1, lo[2]:hi[2]]
+        js = np.nonzero((box == NOGO).any(axis=(0, 2)))[0]
+        if js.size == 0:
+            return None
+        counts = (box == NOGO).sum(axis=(0, 2))
+        j = float(np.average(np.arange(box.shape[1]), weights=counts))
+        return float(g.index_to_world([0, lo[1] + j, 0])[1])
 
     def edt_at(self, pts: torch.Tensor) -> torch.Tensor:
         """Trilinear distance to the bone surface (mm; <= 0 outside). float[N, S, 3] -> float[N, S]."""
@@ -273,15 +294,17 @@ class GoldStandardPlanner:
             while the tip is on the target side, so a GS that crosses the midline would set
             a target no agent is paid to reach).
         exit_side_margin_mm: see ``exit_on_side``.
-        arch_fraction: posterior share of the side's bone volume excluded from the isthmus
-            search (spinous process, laminae).
         narrowing_ratio: the side's bone must be at least this times wider (coronal section
-            area) both behind and in front of the isthmus, else there is no pedicle.
+            area) somewhere behind and somewhere in front of the isthmus (else: the canal's
+            plane, see the module docstring).
+        arch_share: the posterior arch's least share of a side's bone volume: the isthmus is
+            searched in front of that share, and the canal's plane must have it behind.
         axial_step_factor: axial step of the exact cylinder sampling = factor * grid spacing.
         disk_density: cross-section density of the exact sampling (``psp.sim.cylinder.disk_size``).
         num_seeds: screened axes kept (after suppressing near-duplicates) for refinement.
         num_exact: refined GS axes judged with the exact cylinder sampling.
         num_exact_pw: refined PW axes judged with the exact cylinder sampling.
+        pw_refine_rounds: at most this many re-centrings of the fine window on the best PW axis.
         edt_spacing_mm: the screening distance map is computed on blocks of about this size
             (whole voxels; None = the grid's own spacing). Coarser is faster but ranks PW
             axes less well (1 mm on a 0.5 mm grid lost up to 0.6 mm of PW on Duke).
@@ -307,13 +330,14 @@ class GoldStandardPlanner:
         tip_margin_mm: float = 0.0,
         exit_on_side: bool = True,
         exit_side_margin_mm: float = 0.0,
-        arch_fraction: float = 0.1,
         narrowing_ratio: float = 1.25,
+        arch_share: float = 0.1,
         axial_step_factor: float = 0.5,
         disk_density: float = 1.25,
         num_seeds: int = 4,
         num_exact: int = 6,
         num_exact_pw: int = 3,
+        pw_refine_rounds: int = 3,
         edt_spacing_mm: float | None = None,
         cache_dir: str | os.PathLike | None = None,
         num_threads: int | None = 1,
@@ -338,10 +362,10 @@ class GoldStandardPlanner:
                             tip_margin_mm=tip_margin_mm).items():
             if not v >= 0:
                 raise ValueError(f"{name} must be >= 0, got {v}")
-        if not 0 <= arch_fraction < 1:
-            raise ValueError(f"arch_fraction must be in [0, 1), got {arch_fraction}")
         if not narrowing_ratio >= 1:
             raise ValueError(f"narrowing_ratio must be >= 1, got {narrowing_ratio}")
+        if not 0 <= arch_share < 1:
+            raise ValueError(f"arch_share must be in [0, 1), got {arch_share}")
         if min(num_seeds, num_exact, num_exact_pw) < 1:
             raise ValueError(f"num_seeds, num_exact and num_exact_pw must be >= 1, got "
                              f"{num_seeds}, {num_exact}, {num_exact_pw}")
@@ -361,13 +385,16 @@ class GoldStandardPlanner:
         self.tip_margin_mm = float(tip_margin_mm)
         self.exit_on_side = bool(exit_on_side)
         self.exit_side_margin_mm = float(exit_side_margin_mm)
-        self.arch_fraction = float(arch_fraction)
         self.narrowing_ratio = float(narrowing_ratio)
+        self.arch_share = float(arch_share)
         self.axial_step_factor = float(axial_step_factor)
         self.disk_density = float(disk_density)
         self.num_seeds = int(num_seeds)
         self.num_exact = int(num_exact)
         self.num_exact_pw = int(num_exact_pw)
+        if pw_refine_rounds < 0:
+            raise ValueError(f"pw_refine_rounds must be >= 0, got {pw_refine_rounds}")
+        self.pw_refine_rounds = int(pw_refine_rounds)
         self.edt_spacing_mm = None if edt_spacing_mm is None else float(edt_spacing_mm)
         self.cache_dir = cache_dir
         self.device = "cpu"  # the search is small and gather-bound: CPU only
@@ -381,8 +408,8 @@ class GoldStandardPlanner:
         keys = ("diameter_ratio", "drill_length_mm", "transverse_range_deg", "sagittal_range_deg",
                 "coarse_angle_step_deg", "fine_angle_step_deg", "coarse_lattice_mm", "fine_lattice_mm",
                 "screen_step_mm", "entry_zone_factor",
-                "into_body_mm", "tip_margin_mm", "exit_on_side", "exit_side_margin_mm", "arch_fraction", "narrowing_ratio", "axial_step_factor", "disk_density",
-                "num_seeds", "num_exact", "num_exact_pw", "edt_spacing_mm")
+                "into_body_mm", "tip_margin_mm", "exit_on_side", "exit_side_margin_mm", "narrowing_ratio", "arch_share", "axial_step_factor", "disk_density",
+                "num_seeds", "num_exact", "num_exact_pw", "pw_refine_rounds", "edt_spacing_mm")
         return {k: getattr(self, k) for k in keys}
 
     def plan(self, anat: VertebraAnatomy, side: str) -> GoldStandard:
@@ -461,7 +488,6 @@ class GoldStandardPlanner:
 
     # ------------------------------------------------------------------ region
     def _region(self, prep: _Prepared, side: str) -> PedicleRegion:
-        from scipy import ndimage
 
         anat, grid = prep.anat, prep.cgrid  # indices below are in the vertebra's box
         sign = _side_sign(side)
@@ -477,47 +503,67 @@ class GoldStandardPlanner:
                 "check midline_x and that +x is the patient's left in this grid")
         vox_area = prep.spacing ** 2
         area = side_bone.sum(axis=(0, 2)).astype(np.float64) * vox_area  # [Y] mm^2
-        cum = np.cumsum(area)
         j_body = int(grid.world_to_index(prep.body_center)[1])
-        first = int(np.argmax(cum >= self.arch_fraction * cum[-1]))
-        lo, hi = first, j_body
-        if hi - lo < 1:
+        j_first = int(np.argmax(area > 0))
+        if j_body - j_first < 2:
             raise ValueError(
                 f"{name}: no pedicle found: the side's bone has no posterior arch behind the body "
                 f"centre (y = {prep.body_center[1]:.1f} mm); is +y anterior in this grid?")
-        seg = area[lo:hi]
+        seg = area[j_first:j_body]
         if (seg <= 0).any():
-            y_gap = float(grid.index_to_world([0, lo + int(np.argmax(seg <= 0)), 0])[1])
+            y_gap = float(grid.index_to_world([0, j_first + int(np.argmax(seg <= 0)), 0])[1])
             raise ValueError(
                 f"{name}: no pedicle found: the {side} side's bone is not connected between the "
                 f"posterior arch and the body (empty coronal slice at y = {y_gap:.1f} mm)")
-        j_min = int(np.argmin(seg))
-        # Middle of the plateau of near-minimal area around the minimum (straight pedicles).
-        thr = seg[j_min] * 1.05 + vox_area
-        a, b = j_min, j_min
-        while a > 0 and seg[a - 1] <= thr:
-            a -= 1
-        while b < len(seg) - 1 and seg[b + 1] <= thr:
-            b += 1
-        j_i = lo + (a + b) // 2
-        # A pedicle is a narrowing: bone must widen again behind it (the arch) and in front (body).
-        behind, front = float(area[:lo + a].max(initial=0.0)), float(area[lo + b + 1:j_body + 1].max(initial=0.0))
-        if min(behind, front) < self.narrowing_ratio * area[j_i]:
-            y_i = float(grid.index_to_world([0, j_i, 0])[1])
-            raise ValueError(
-                f"{name}: no pedicle found: the {side} side's bone does not narrow between a posterior "
-                f"arch and the body (smallest coronal section {area[j_i]:.0f} mm^2 at y = {y_i:.1f} mm, "
-                f"largest behind {behind:.0f}, in front {front:.0f}); the vertebra needs a body, "
-                "pedicles and a posterior arch joined in one piece of bone")
+        # The isthmus: the smallest section with at least narrowing_ratio times more bone both
+        # somewhere behind it (the arch) and somewhere in front up to the body centre, ...
+        ahead = area[: j_body + 1]
+        behind_max = np.concatenate([[0.0], np.maximum.accumulate(ahead)[:-1]])  # max area[:j]
+        front_max = np.concatenate([np.maximum.accumulate(ahead[::-1])[::-1][1:], [0.0]])  # max area[j+1:]
+        r = self.narrowing_ratio
+        valid = (ahead > 0) & (behind_max >= r * ahead) & (front_max >= r * ahead)
+        # ... in front of the posterior arch_share of the side's bone (the arch's own waists,
+        # between spinous process, laminae and articular processes, lie behind the pedicle).
+        cum = np.cumsum(area)
+        j_arch = int(np.argmax(cum >= self.arch_share * cum[-1]))
+        valid[:max(j_first, j_arch)] = False
+        if valid.any():
+            cand = np.where(valid, ahead, np.inf)
+            j_min = int(np.argmin(cand))
+            # Middle of the run of near-minimal valid sections around it (a straight pedicle).
+            thr = ahead[j_min] * 1.05 + vox_area
+            a, b = j_min, j_min
+            while a > 0 and valid[a - 1] and ahead[a - 1] <= thr:
+                a -= 1
+            while b < j_body and valid[b + 1] and ahead[b + 1] <= thr:
+                b += 1
+            j_i = (a + b) // 2
+        else:
+            # No narrowing (a broad L5 pedicle merging with its transverse process, smoothed
+            # meshes): take the coronal plane through the spinal canal, whose sides are the
+            # pedicles, if the grid has one.
+            j_small = j_first + int(np.argmin(seg))
+            j_c = None if prep.canal_y is None else int(grid.world_to_index([0.0, prep.canal_y, 0.0])[1])
+            arch = 0.0 if j_c is None else float(area[:max(j_c, 0)].sum() / area.sum())
+            if j_c is None or not j_first <= j_c < j_body or area[j_c] <= 0 or arch < self.arch_share:
+                canal = ("no spinal canal (no-go between body and arch) to place it beside" if prep.canal_y is None
+                         else f"the spinal canal's plane y = {prep.canal_y:.1f} mm has no {side} bone there"
+                         if not j_first <= j_c < j_body or area[j_c] <= 0
+                         else f"only {100 * arch:.0f} % of the {side} side's bone lies behind the spinal "
+                              f"canal's plane y = {prep.canal_y:.1f} mm (no posterior arch)")
+                raise ValueError(
+                    f"{name}: no pedicle found: the {side} side's bone does not narrow by {r}x between "
+                    f"a posterior arch and the body (coronal sections from {seg.min():.0f} mm^2 at "
+                    f"y = {float(grid.index_to_world([0, j_small, 0])[1]):.1f} mm to {seg.max():.0f} mm^2) "
+                    f"and {canal}; the vertebra needs a body, pedicles and a posterior arch joined in "
+                    "one piece of bone")
+            j_i = j_c
+        # Every bone blob of the side in that slice: blobs that do not lead into the body (a
+        # transverse process, an articular process) fail the containment test by themselves.
         sl = side_bone[:, j_i, :]
-        blobs, nb = ndimage.label(sl)
-        if nb > 1:
-            sizes = np.bincount(blobs.ravel())
-            sizes[0] = 0
-            sl = blobs == int(np.argmax(sizes))
         ix, iz = np.nonzero(sl)
         y_i = float(grid.index_to_world([0, j_i, 0])[1])
-        # Regular (x, z) lattice over the blob, kept where the nearest voxel is in the blob.
+        # Regular (x, z) lattice over the slice's bone, kept where the nearest voxel is bone.
         step = self.coarse_lattice_mm
         x0, x1 = grid.index_to_world([ix.min(), 0, 0])[0], grid.index_to_world([ix.max(), 0, 0])[0]
         z0, z1 = grid.index_to_world([0, 0, iz.min()])[2], grid.index_to_world([0, 0, iz.max()])[2]
@@ -529,7 +575,7 @@ class GoldStandardPlanner:
         pts = np.stack([gx.ravel(), np.full(gx.size, y_i), gz.ravel()], -1)
         idx = grid.world_to_index(pts)
         keep = sl[idx[:, 0], idx[:, 2]]
-        if not keep.any():  # a blob thinner than the lattice: use its voxel centres
+        if not keep.any():  # bone thinner than the lattice: use its voxel centres
             pts = grid.index_to_world(np.stack([ix, np.full(ix.size, j_i), iz], -1))
         else:
             pts = pts[keep]
@@ -580,9 +626,23 @@ class GoldStandardPlanner:
         fp, ft, fa, _ = self._refine_set(seeds, p, t_deg, a_deg)
         fscr = self._screen(prep, fp, ft, fa, sign, s, i0)
         fpw = self._pw_screen(fscr, prep.spacing)
-        order = torch.argsort(fpw, descending=True)[: self.num_exact_pw]
+        # Local search for PW: re-centre the fine window on the best axis while it improves
+        # (a seed's best coarse angle can sit a cell away from the pedicle's axis).
+        for _ in range(self.pw_refine_rounds):
+            j = int(torch.argmax(fpw))
+            rp, rt, ra, _ = self._refine_set([j], fp, ft, fa)
+            rscr = self._screen(prep, rp, rt, ra, sign, s, i0)
+            rpw = self._pw_screen(rscr, prep.spacing)
+            fp, ft, fa = torch.cat([fp, rp]), torch.cat([ft, rt]), torch.cat([fa, ra])
+            fscr = {k: torch.cat([fscr[k], rscr[k]]) for k in fscr}
+            fpw = torch.cat([fpw, rpw])
+            if float(rpw.max()) <= float(fpw[j]) + 1e-6:
+                break
+        order = self._distinct_best(fpw, fp, ft, fa, self.num_exact_pw)
+        opt = self._pw_screen(fscr, prep.spacing, ball_shift=True)
+        order += [j for j in self._distinct_best(opt, fp, ft, fa, self.num_exact_pw) if j not in order]
         contained = []
-        for j in order.tolist():
+        for j in order:
             if fpw[j] > 0:
                 u = _direction(ft[j:j + 1], fa[j:j + 1], sign)[0]
                 contained.append((self._exact_pw(prep, fp[j], u, float(fpw[j])), j, u))
@@ -599,7 +659,7 @@ class GoldStandardPlanner:
         d = self.diameter_ratio * pw
         gsc = self._gs_screen(fscr, d, h_screen)
         # Exact judgement of the best refined axes, plus the PW axis (always feasible for d < PW).
-        order = torch.argsort(gsc, descending=True)[: self.num_exact].tolist()
+        order = self._distinct_best(gsc, fp, ft, fa, self.num_exact)
         cand = [(fp[j], ft[j], fa[j]) for j in order if gsc[j] > 0]
         cand.append((fp[pw_axis], ft[pw_axis], fa[pw_axis]))
         best = None
@@ -612,9 +672,11 @@ class GoldStandardPlanner:
             raise ValueError(f"{name}: no safe drill of d = {d:.2f} mm found through the pedicle")
         u = best["direction"]
         tr, sg = gs_angles(u, side)
+        pw_u = _direction(ft[pw_axis].view(1), fa[pw_axis].view(1), sign)[0].numpy().astype(np.float64)
         return GoldStandard(entry=best["entry"], exit=best["exit"], direction=u, pw_mm=float(pw),
                             d_mm=float(d), ideal_penetration_mm=float(best["penetration"]),
-                            ideal_damage_mm=float(best["damage"]), transverse_deg=tr, sagittal_deg=sg)
+                            ideal_damage_mm=float(best["damage"]), transverse_deg=tr, sagittal_deg=sg,
+                            pedicle_axis=pw_u)
 
     def _s_mid(self, prep: _Prepared, p: torch.Tensor, u: torch.Tensor, sign: int) -> torch.Tensor:
         """Largest s at which the axis point is still on the target side (+inf if always). float[N]."""
@@ -660,8 +722,14 @@ class GoldStandardPlanner:
         return dict(e=e, bone=bone, canc=canc, run_start=run_start, i_body=i_body, i_mid=i_mid, uy=uy,
                     h=torch.full((p.shape[0],), h), i0=torch.full((p.shape[0],), i0, dtype=torch.int64))
 
-    def _pw_screen(self, scr: dict, spacing: float) -> torch.Tensor:
-        """Largest D per axis (mm) with ball containment over [s_c(D), s_body]; 0 if none. float[N]."""
+    def _pw_screen(self, scr: dict, spacing: float, ball_shift: bool = False) -> torch.Tensor:
+        """Largest D per axis (mm) whose balls fit along [s_c(D) + D/2, s_body]; 0 if none. float[N].
+
+        Without ``ball_shift`` the balls start at s_c and reach D/2 behind it, where the cylinder
+        need not be in bone: a pessimistic screen (a thin lamina just behind s_c hides a good
+        axis). With it they start D/2 in: optimistic (a wall breach within D/2 of s_c goes
+        unseen). The exact judgement takes the best of both lists.
+        """
         e, i_body, run_start = scr["e"], scr["i_body"], scr["run_start"]
         h, i0 = float(scr["h"][0]), int(scr["i0"][0])
         N, S = e.shape
@@ -672,6 +740,8 @@ class GoldStandardPlanner:
         ladder = torch.arange(1, int(d_max / (0.25 * spacing)) + 2, dtype=_DTYPE) * 0.25 * spacing  # [K]
         ic = torch.minimum(run_start[:, None] + torch.ceil(self.entry_zone_factor * ladder[None, :] / h).long(),
                            torch.full((1, 1), i0))
+        if ball_shift:
+            ic = torch.minimum(ic + torch.round(0.5 * ladder[None, :] / h).long(), i_body[:, None])
         ic = ic.clamp(0, S - 1)
         ok = torch.gather(suffix_min, 1, ic) >= 0.5 * ladder[None, :]
         ok &= (run_start >= 0)[:, None]
@@ -696,6 +766,19 @@ class GoldStandardPlanner:
         c_back = torch.where(back >= 0, torch.gather(cum, 1, back.clamp(min=0)[:, None])[:, 0], torch.zeros_like(c_tip))
         score = h * (c_tip - c_back).to(_DTYPE)
         return torch.where(valid, score, torch.zeros_like(score))
+
+    @staticmethod
+    def _distinct_best(score: torch.Tensor, p: torch.Tensor, t: torch.Tensor, a: torch.Tensor, n: int) -> list[int]:
+        """Indices of the n best scores, each axis (point, angles) once."""
+        out, seen = [], set()
+        for j in torch.argsort(score, descending=True).tolist():
+            key = (*np.round(p[j].numpy(), 4), round(float(t[j]), 4), round(float(a[j]), 4))
+            if key not in seen:
+                seen.add(key)
+                out.append(j)
+                if len(out) == n:
+                    break
+        return out
 
     def _seeds(self, score: torch.Tensor, p: torch.Tensor, t: torch.Tensor, a: torch.Tensor) -> list[int]:
         """Best axes, skipping ones within a coarse cell (angles and lattice) of a kept one."""
@@ -890,14 +973,17 @@ class GoldStandardPlanner:
 
 def _gs_to_dict(gs: GoldStandard) -> dict:
     d = dataclasses.asdict(gs)
-    for k in ("entry", "exit", "direction"):
-        d[k] = [float(v) for v in np.asarray(d[k]).ravel()]
+    for k in ("entry", "exit", "direction", "pedicle_axis"):
+        if d[k] is not None:
+            d[k] = [float(v) for v in np.asarray(d[k]).ravel()]
     return d
 
 
 def _gs_from_dict(d: dict) -> GoldStandard:
     kw = dict(d)
-    for k in ("entry", "exit", "direction"):
+    for k in ("entry", "exit", "direction", "pedicle_axis"):
+        if k == "pedicle_axis" and kw.get(k) is None:
+            continue
         arr = np.asarray(kw[k], dtype=np.float64)
         if arr.shape != (3,) or not np.all(np.isfinite(arr)):
             raise ValueError(f"bad {k} in cached gold standard")

@@ -43,16 +43,29 @@ def _paper_name(human: str, table: dict[str, float]) -> str | None:
     return None
 
 
-def instance_row(inst: Instance) -> dict:
-    """One report row (exactly JSON_KEYS) of an instance."""
+def instance_row(inst: Instance, extra: bool = False) -> dict:
+    """One report row of an instance: exactly JSON_KEYS, plus with ``extra`` the transverse
+    angle of the pedicle's own axis (the PW cylinder's), ``pedicle_transverse_deg`` (None when
+    the planner did not record it)."""
     g = inst.gs
-    return {"human": inst.human, "level": inst.level, "side": inst.side, "pw_mm": float(g.pw_mm),
-            "d_mm": float(g.d_mm), "transverse_deg": float(g.transverse_deg), "sagittal_deg": float(g.sagittal_deg),
-            "ideal_penetration_mm": float(g.ideal_penetration_mm), "ideal_damage_mm": float(g.ideal_damage_mm)}
+    row = {"human": inst.human, "level": inst.level, "side": inst.side, "pw_mm": float(g.pw_mm),
+           "d_mm": float(g.d_mm), "transverse_deg": float(g.transverse_deg), "sagittal_deg": float(g.sagittal_deg),
+           "ideal_penetration_mm": float(g.ideal_penetration_mm), "ideal_damage_mm": float(g.ideal_damage_mm)}
+    if extra:
+        from psp.anatomy.planner import gs_angles
+
+        axis = getattr(g, "pedicle_axis", None)
+        row["pedicle_transverse_deg"] = None if axis is None else float(gs_angles(axis, inst.side)[0])
+    return row
 
 
-def report_rows(instances: Sequence[Instance]) -> list[dict]:
-    return [instance_row(i) for i in instances]
+def report_rows(instances: Sequence[Instance], extra: bool = False) -> list[dict]:
+    return [instance_row(i, extra) for i in instances]
+
+
+def json_rows(rows: Sequence[dict]) -> list[dict]:
+    """The rows reduced to exactly JSON_KEYS (what ``--json`` prints)."""
+    return [{k: r[k] for k in JSON_KEYS} for r in rows]
 
 
 @dataclass(frozen=True)
@@ -103,8 +116,11 @@ def check_targets(rows: Sequence[dict]) -> list[Check]:
         if h.lower() == PW_TARGET_HUMAN.lower():
             for lv, pw in _level_means(rows, h, "pw_mm"):
                 checks.append(_rel_check(f"{h} {lv} PW", pw, LITERATURE_PW_MM[lv], PW_TOLERANCE))
-        for key, what, tol in (("pw_mm", "PW", PW_TREND_TOLERANCE_MM),
-                               ("transverse_deg", "transverse angle", ANGLE_TREND_TOLERANCE_DEG)):
+        trends = [("pw_mm", "PW", PW_TREND_TOLERANCE_MM),
+                  ("transverse_deg", "transverse angle", ANGLE_TREND_TOLERANCE_DEG)]
+        if all(r.get("pedicle_transverse_deg") is not None for r in mine):
+            trends.append(("pedicle_transverse_deg", "pedicle-axis transverse angle", ANGLE_TREND_TOLERANCE_DEG))
+        for key, what, tol in trends:
             means = _level_means(rows, h, key)
             if len(means) >= 2:
                 vals = [v for _, v in means]
@@ -116,7 +132,8 @@ def check_targets(rows: Sequence[dict]) -> list[Check]:
 def _trend_text(rows: Sequence[dict], check_name: str) -> str:
     """'8.1, 8.6, ...' level means behind a trend check (named '<human> <what> increasing ...')."""
     human = check_name.split(" ")[0]
-    key = "pw_mm" if " PW increasing" in check_name else "transverse_deg"
+    key = ("pw_mm" if " PW increasing" in check_name else
+           "pedicle_transverse_deg" if "pedicle-axis" in check_name else "transverse_deg")
     return ", ".join(f"{v:.1f}" for _, v in _level_means(rows, human, key))
 
 
@@ -128,9 +145,10 @@ def format_report(rows: Sequence[dict], checks: Sequence[Check] | None = None) -
     """Plain-text report: one line per row, then per-human means and the target checks."""
     checks = check_targets(rows) if checks is None else checks
     lines = []
-    head = (f"{'human':<8}{'level':<6}{'side':<7}{'PW':>6}{'lit':>6}{'d':>6}{'trans':>7}{'lit':>5}"
+    head = (f"{'human':<8}{'level':<6}{'side':<7}{'PW':>6}{'lit':>6}{'d':>6}{'trans':>7}{'ped':>6}{'lit':>5}"
             f"{'sagit':>7}{'pen':>7}{'paper':>7}{'dam':>7}{'paper':>7}")
-    lines.append("per (human, level, side): PW and d in mm (lit = Zindrick 1987), angles in degrees,")
+    lines.append("per (human, level, side): PW and d in mm (lit = Zindrick 1987), angles in degrees")
+    lines.append("(trans = GS transverse angle, ped = the pedicle axis's, i.e. the PW cylinder's),")
     lines.append("ideal penetration / damage in mm (paper = the paper's ideal column, per-human means)")
     lines.append(head)
     lines.append("-" * len(head))
@@ -138,7 +156,8 @@ def format_report(rows: Sequence[dict], checks: Sequence[Check] | None = None) -
         p = _paper_name(r["human"], PAPER_IDEAL_PENETRATION_MM)
         lines.append(
             f"{r['human']:<8}{r['level']:<6}{r['side']:<7}{r['pw_mm']:>6.2f}{_fmt(LITERATURE_PW_MM.get(r['level'])):>6}"
-            f"{r['d_mm']:>6.2f}{r['transverse_deg']:>7.1f}{_fmt(LITERATURE_TRANSVERSE_DEG.get(r['level']), 0):>5}"
+            f"{r['d_mm']:>6.2f}{r['transverse_deg']:>7.1f}{_fmt(r.get('pedicle_transverse_deg')):>6}"
+            f"{_fmt(LITERATURE_TRANSVERSE_DEG.get(r['level']), 0):>5}"
             f"{r['sagittal_deg']:>7.1f}{r['ideal_penetration_mm']:>7.1f}"
             f"{_fmt(PAPER_IDEAL_PENETRATION_MM.get(p) if p else None):>7}"
             f"{r['ideal_damage_mm']:>7.1f}{_fmt(PAPER_IDEAL_DAMAGE_MM.get(p) if p else None):>7}")
@@ -158,7 +177,8 @@ def format_report(rows: Sequence[dict], checks: Sequence[Check] | None = None) -
             f"{(dc.mark if dc else '-'):>6}")
     lines.append("")
     lines.append("targets: penetration within 10 %, damage within 25 % of the paper; Duke PW within 15 % of "
-                 "the literature; PW and transverse angle increasing L1 -> L5")
+                 "the literature; PW and transverse angle increasing L1 -> L5 (level means, tolerance "
+                 f"{PW_TREND_TOLERANCE_MM} mm / {ANGLE_TREND_TOLERANCE_DEG} deg)")
     for c in checks:
         if c.target is not None:
             err = 100.0 * (c.measured - c.target) / c.target
@@ -190,14 +210,16 @@ def markdown_table(rows: Sequence[dict], checks: Sequence[Check] | None = None) 
     out.append("")
     humans = list(dict.fromkeys(r["human"] for r in rows))
     out.append("| level | literature PW (mm) | " + " | ".join(f"{h} PW" for h in humans)
-               + " | literature transverse (deg) | " + " | ".join(f"{h} transverse" for h in humans) + " |")
+               + " | literature transverse (deg) | " + " | ".join(f"{h} GS / pedicle transverse" for h in humans) + " |")
     out.append("|---" * (3 + 2 * len(humans)) + "|")
     for lv in LEVELS:
         pws, trs = [], []
         for h in humans:
             v = [r for r in rows if r["human"] == h and r["level"] == lv]
             pws.append(f"{np.mean([r['pw_mm'] for r in v]):.2f}" if v else "-")
-            trs.append(f"{np.mean([r['transverse_deg'] for r in v]):.1f}" if v else "-")
+            ped = [r.get("pedicle_transverse_deg") for r in v]
+            ped_s = f"{np.mean(ped):.1f}" if v and all(p is not None for p in ped) else "-"
+            trs.append(f"{np.mean([r['transverse_deg'] for r in v]):.1f} / {ped_s}" if v else "-")
         out.append(f"| {lv} | {LITERATURE_PW_MM[lv]} | " + " | ".join(pws) + f" | {LITERATURE_TRANSVERSE_DEG[lv]:.0f} | "
                    + " | ".join(trs) + " |")
     out.append("")

@@ -36,8 +36,18 @@ from psp.sim.grids import GridBank
 from psp.sim.measure import cancellous_length, is_safe, preserve_length
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small tensors: one torch thread avoids oversubscribing a shared CPU (restored after)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 def make_phantom(spacing: float = 1.0, r_ped: float = 4.0, transverse_deg: float = 0.0,
-                 shift=(0.0, 0.0, 0.0), nogo_sphere=None) -> VertebraAnatomy:
+                 shift=(0.0, 0.0, 0.0), nogo_sphere=None, lamina_half_height: float = 10.0,
+                 canal: bool = True) -> VertebraAnatomy:
     s, cortex = spacing, 1.0
     xs = np.arange(-35, 35 + 1e-9, s)
     ys = np.arange(-65, 55 + 1e-9, s)
@@ -50,8 +60,9 @@ def make_phantom(spacing: float = 1.0, r_ped: float = 4.0, transverse_deg: float
     def box(x0, x1, y0, y1, z0, z1, c):
         return (X >= x0 + c) & (X <= x1 - c) & (Y >= y0 + c) & (Y <= y1 - c) & (Z >= z0 + c) & (Z <= z1 - c)
 
-    outer = box(-20, 20, 10, 40, -12, 12, 0) | box(-16, 16, -18, -10, -10, 10, 0)
-    inner = box(-20, 20, 10, 40, -12, 12, cortex) | box(-16, 16, -18, -10, -10, 10, cortex)
+    lh = lamina_half_height
+    outer = box(-20, 20, 10, 40, -12, 12, 0) | box(-16, 16, -18, -10, -lh, lh, 0)
+    inner = box(-20, 20, 10, 40, -12, 12, cortex) | box(-16, 16, -18, -10, -lh, lh, cortex)
     t = math.radians(transverse_deg)
     for sign in (1, -1):
         ux, uy = -sign * math.sin(t), math.cos(t)
@@ -63,7 +74,8 @@ def make_phantom(spacing: float = 1.0, r_ped: float = 4.0, transverse_deg: float
         inner |= seg & (rad <= r_ped - cortex)
     lab[outer] = CORTICAL
     lab[inner] = CANCELLOUS
-    lab[(np.hypot(X, Y) <= 5.0) & (np.abs(Z) <= 18) & ~outer] = NOGO
+    if canal:
+        lab[(np.hypot(X, Y) <= 5.0) & (np.abs(Z) <= 18) & ~outer] = NOGO
     lab[(Y > 40) & (Y <= 48) & (np.abs(X) <= 10) & (np.abs(Z) <= 12)] = NOGO
     if nogo_sphere is not None:
         c, r = nogo_sphere
@@ -106,6 +118,7 @@ def test_straight_pedicle_pw_and_gs(straight):
     # Along the pedicle: d/2 <= 2.8 leaves 1.2 mm of play per side over the 22 mm pedicle,
     # so the axis stays within a few degrees of +y and crosses y = 0 near (10, 0, 0).
     assert abs(g.transverse_deg) <= 3.0 and abs(g.sagittal_deg) <= 3.0
+    assert np.dot(g.pedicle_axis, [0.0, 1.0, 0.0]) >= math.cos(math.radians(2.0))
     assert np.linalg.norm(crossing(g, 0.0) - [10.0, 0.0, 0.0]) <= 4.0 - g.d_mm / 2 + 0.5
     # Cancellous voxel centres along the axis: lamina y = -17..-11, pedicle core -10..10, body
     # 11..39 -> y = -17..39 = 57 voxels = 57 mm; the drill hugs the core (radius 3 > d/2).
@@ -149,6 +162,9 @@ def test_oblique_pedicle_angle_is_found():
         g = pl.plan(anat, side)
         assert 6.0 <= g.pw_mm <= 8.0
         assert g.transverse_deg == pytest.approx(15.0, abs=4.0)
+        # the PW cylinder's axis is the pedicle's own: it has no play, so it is tighter
+        ped_t, ped_s = gs_angles(g.pedicle_axis, side)
+        assert ped_t == pytest.approx(15.0, abs=2.0) and abs(ped_s) <= 2.0
         assert abs(g.sagittal_deg) <= 4.0
         assert sign * g.direction[0] < 0  # converges toward the midline
         assert bool(is_safe(drill_labels(anat, g)[0])[0])
@@ -177,6 +193,33 @@ def test_nogo_in_the_body_is_avoided():
     lab, _ = drill_labels(anat, g)
     assert bool(is_safe(lab)[0])
     assert g.ideal_penetration_mm < 57.0 - 0.5
+
+
+def test_no_narrowing_falls_back_to_the_canal_plane():
+    # A thin lamina (|z| <= 1.5: 16 x 3 = 48 voxels of coronal section per side, 96 where it
+    # overlaps the pedicle at y = -11..-10) behind a pedicle of radius 5 (81 voxels): nothing
+    # behind is 1.25 x 81 = 101 wide, so the section does not narrow and the planner takes the
+    # plane through the canal (centroid y = 0), beside the pedicles, and still finds the
+    # pedicle (the 3 mm lamina lies in the entry zone). This arch holds only 7 %
+    # of a side's bone behind the canal plane (a real one: about a third), hence arch_share.
+    anat = make_phantom(r_ped=5.0, lamina_half_height=1.5)
+    cfg = dict(cache_dir="", arch_share=0.05)
+    assert find_pedicle_region(anat, "left", **cfg).isthmus_y == pytest.approx(0.0, abs=1.0)
+    with pytest.raises(ValueError, match=r"only 7 % of the left side's bone lies behind the spinal canal"):
+        find_pedicle_region(anat, "left", cache_dir="")  # default share 10 %
+    for side, sign in (("left", 1), ("right", -1)):
+        g = plan_gold_standard(anat, side, **cfg)
+        # The exact PW of the pedicle's own axis is 9.3 here, but the screening's balls at the
+        # containment start (y = -8.7) reach back into the 3 mm lamina and rank that axis low;
+        # the planner settles for a slightly tilted one (8.0-8.4): a known search limit for a
+        # pedicle that ends in a plate thinner than itself.
+        assert 7.5 <= g.pw_mm <= 10.0
+        c = crossing(g, 0.0)
+        assert math.hypot(c[0] - sign * 10.0, c[2]) <= 5.0 - g.d_mm / 2 + 0.5
+        assert bool(is_safe(drill_labels(anat, g)[0])[0])
+    # without a canal there is nothing to fall back on: a clear error
+    with pytest.raises(ValueError, match=r"phantom/L3/left: no pedicle found.*no spinal canal"):
+        plan_gold_standard(make_phantom(r_ped=5.0, lamina_half_height=1.5, canal=False), "left", **cfg)
 
 
 def test_translation_invariance(straight):

@@ -21,6 +21,15 @@ from psp.sim.measure import is_safe
 PAPER_HUMANS = ("Duke", "Glenn", "Ella", "Jeduk", "Fats")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small tensors: one torch thread avoids oversubscribing a shared CPU (restored after)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 @pytest.fixture(scope="module")
 def cache_env(tmp_path_factory):
     """A private cache for the module (grids and plans), so the CLI runs reuse the fixture's work."""
