@@ -1,0 +1,159 @@
+"""Simulator benchmark: ``python -m psp.bench sim [--quick] [--json]``.
+
+Rows: the batched simulator at each batch size (1, 64, 1024, 4096 on CPU; + 8192 on CUDA)
+with the observation off, the CPU preset's and the paper preset's, and the numpy reference
+(one drill) in the same run. Columns: impl, device, batch, obs, steps_per_s (drill-steps per
+second of wall time; steps_per_cpu_s per second of the process's CPU time), bytes_per_env (simulator state per drill, observation excluded: pose,
+scalars, the bit-packed damage record, the episode's noisy surface points), plus obs_bytes
+(one observation) and ms_per_step.
+
+Workload: the synthetic humans at the CPU preset's 1 mm spacing (default Duke, all levels,
+both sides: drill diameters 5.5 to 11.5 mm), every drill reset once, then steps with a
+forward-biased random policy (forward with probability 1/2, else uniform over the 11 actions)
+so that drills travel from the air through muscle into bone as in training; the first steps
+(warm-up) are not timed. Torch runs single-threaded by default (the machine is shared;
+``--threads`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from psp.sim import SimConfig, Simulator
+from psp.sim.reference import ReferenceSim
+
+CONF = Path(__file__).resolve().parents[2] / "conf" / "env"
+OBS_PRESETS = ("off", "cpu", "paper")
+
+
+def preset_config(obs: str, **overrides) -> SimConfig:
+    """SimConfig of conf/env/cpu.yaml with the observation of the named preset (or off)."""
+    import yaml
+
+    base = yaml.safe_load((CONF / "cpu.yaml").read_text())
+    if obs == "paper":
+        base.update(yaml.safe_load((CONF / "paper.yaml").read_text()))
+    base.pop("_target_", None)
+    base["observation"] = obs != "off"
+    base.update(overrides)
+    return SimConfig(**base)
+
+
+def policy(n: int, g: torch.Generator, device) -> torch.Tensor:
+    """Forward with probability 1/2, else uniform over the 11 actions."""
+    fwd = torch.rand(n, generator=g, device=device) < 0.5
+    a = torch.randint(0, 11, (n,), generator=g, device=device)
+    return torch.where(fwd, torch.zeros_like(a), a)
+
+
+def bench_batched(instances, obs: str, batch: int, device: str, steps: int, warmup: int) -> dict:
+    sim = Simulator(instances, preset_config(obs, horizon=10_000), device=device)
+    g = torch.Generator(device=device).manual_seed(0)
+    state, out = sim.initial_state(batch, g)
+    for _ in range(warmup):
+        state, out = sim.step(state, policy(batch, g, device), g)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        state, out = sim.step(state, policy(batch, g, device), g)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    dt = (time.perf_counter() - t0) / steps
+    cpu = (time.process_time() - c0) / steps
+    obs_bytes = int(np.prod(sim.obs_shape)) if sim.obs_shape else 0
+    return {"impl": "batched", "device": device, "batch": batch, "obs": obs, "steps_per_s": batch / dt,
+            "bytes_per_env": sim.state_bytes_per_drill(), "obs_bytes": obs_bytes, "ms_per_step": dt * 1e3,
+            "steps_per_cpu_s": batch / cpu if device == "cpu" else None}
+
+
+def bench_reference(instances, obs: str, steps: int) -> dict:
+    """One drill through the same forward-biased policy; l_safe marched, every voxel centre tested."""
+    cfg = preset_config(obs, horizon=10_000)
+    sim = Simulator(instances, cfg)
+    ref = ReferenceSim(instances, cfg)
+    g = torch.Generator().manual_seed(0)
+    state, _ = sim.initial_state(1, g)
+    surf = state.surface[0].double().numpy()
+    d = ref.start(int(state.instance[0]), state.tip[0].double().numpy(), state.rot[0].double().numpy(),
+                  scale=state.scale[0].double().numpy(), surface=surf[surf[:, 0] < 1e5])
+    rng = np.random.default_rng(0)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        a = 0 if rng.random() < 0.5 else int(rng.integers(0, 11))
+        ref.step(d, a, rng.normal(size=5) + rng.uniform(-1, 1, 5))
+        if obs != "off":
+            ref.observe(d)
+    dt = (time.perf_counter() - t0) / steps
+    cpu = (time.process_time() - c0) / steps
+    return {"impl": "reference", "device": "cpu", "batch": 1, "obs": obs, "steps_per_s": 1.0 / dt,
+            "bytes_per_env": None, "obs_bytes": int(np.prod(cfg.obs_shape)) if obs != "off" else 0,
+            "ms_per_step": dt * 1e3, "steps_per_cpu_s": 1.0 / cpu}
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"{'impl':10s} {'device':7s} {'batch':>6s} {'obs':6s} {'steps/s':>11s} {'steps/cpu-s':>12s} "
+            f"{'ms/step':>9s} {'bytes/env':>10s}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        b = "-" if r["bytes_per_env"] is None else f"{r['bytes_per_env']:,}"
+        c = "-" if r.get("steps_per_cpu_s") is None else f"{r['steps_per_cpu_s']:,.0f}"
+        lines.append(f"{r['impl']:10s} {r['device']:7s} {r['batch']:6d} {r['obs']:6s} {r['steps_per_s']:11,.0f} "
+                     f"{c:>12s} {r['ms_per_step']:9.1f} {b:>10s}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m psp.bench sim", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="batches 1 and 64, Duke L3 only, few steps")
+    ap.add_argument("--json", action="store_true", help="print the rows as a JSON list instead of the table")
+    ap.add_argument("--device", default="auto", help="cpu, cuda or auto (cpu, plus cuda when present)")
+    ap.add_argument("--humans", nargs="+", default=["Duke"])
+    ap.add_argument("--levels", nargs="+", default=None)
+    ap.add_argument("--spacing", type=float, default=1.0, help="simulation grid spacing, mm")
+    ap.add_argument("--batches", nargs="+", type=int, default=None)
+    ap.add_argument("--obs", nargs="+", default=list(OBS_PRESETS), choices=OBS_PRESETS)
+    ap.add_argument("--steps", type=int, default=None, help="timed steps per row")
+    ap.add_argument("--warmup", type=int, default=None, help="untimed steps first")
+    ap.add_argument("--reference-steps", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from psp.anatomy.library import build_instances
+
+    levels = args.levels or (["L3"] if args.quick else ["L1", "L2", "L3", "L4", "L5"])
+    instances = build_instances(args.humans, levels=levels, spacing=args.spacing)
+    devices = ["cpu"] if args.device in ("auto", "cpu") else [args.device]
+    if args.device == "auto" and torch.cuda.is_available():
+        devices.append("cuda")
+    steps = args.steps or (3 if args.quick else 5)
+    warmup = args.warmup if args.warmup is not None else (3 if args.quick else 15)
+    rows = []
+    for dev in devices:
+        batches = args.batches or ([1, 64] if args.quick else [1, 64, 1024, 4096] + ([8192] if dev == "cuda" else []))
+        for obs in args.obs:
+            for b in batches:
+                rows.append(bench_batched(instances, obs, b, dev, steps, warmup))
+                if not args.json:
+                    print(table(rows[-1:]).splitlines()[-1], flush=True)
+    for obs in [o for o in args.obs if o != "paper"]:
+        rows.append(bench_reference(instances, obs, args.reference_steps or (1 if args.quick else 3)))
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print()
+        print(table(rows))
+        cpu = {(r["impl"], r["batch"], r["obs"]): r["steps_per_s"] for r in rows if r["device"] == "cpu"}
+        ref = cpu.get(("reference", 1, "cpu")) or cpu.get(("reference", 1, "off"))
+        best = cpu.get(("batched", 1024, "cpu"))
+        if ref and best:
+            print(f"\nbatch 1024, cpu preset: {best:,.0f} drill-steps/s = {best / ref:,.0f} x the reference")
+        print("steps/s: wall clock; steps/cpu-s: per second of this process's CPU time (what an idle core gives "
+              "when the machine is shared)")
+    return 0
