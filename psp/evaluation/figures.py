@@ -207,14 +207,16 @@ def plot_tradeoff(summary: Sequence[Mapping], path: str | Path, title: str = "")
 # --- safe-distance map (Figure 4c) ----------------------------------------------------------
 
 
-def pedicle_plane(gs, lateral_mm: float = 20.0, back_mm: float = 30.0, depth_mm: float = 45.0,
+def pedicle_plane(gs, lateral_mm: float = 25.0, back_mm: float = 30.0, depth_mm: float | None = None,
                   step_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Points of the plane through the GS axis spanned by u = GS direction and w = the unit
     vector perpendicular to u in the axial plane (w = u x e_z, normalised).
 
     Returns (points float64[A, Bw, 3] world mm, a float64[A] mm along u from the GS entry,
-    b float64[Bw] mm along w, (u, w) float64[2, 3]).
+    b float64[Bw] mm along w, (u, w) float64[2, 3]). ``depth_mm`` None = 10 mm past the GS exit.
     """
+    if depth_mm is None:
+        depth_mm = float(np.linalg.norm(np.asarray(gs.exit) - np.asarray(gs.entry))) + 10.0
     u = np.asarray(gs.direction, dtype=np.float64)
     u = u / np.linalg.norm(u)
     w = np.cross(u, np.array([0.0, 0.0, 1.0]))

@@ -245,7 +245,7 @@ def tradeoff_markdown(summary: Sequence[Mapping]) -> str:
     for r in summary:
         if r["role"] == "without_filter":
             body.append([r["human"], "no filter", "–", _fmt(r["safe_rate_pct"]), _fmt(r["penetration_mm"]),
-                         _fmt(r["penetration_gs_pct"]), _fmt(r["damage_mm"]), "0.0", _fmt(r["episode_cost"], 2),
+                         _fmt(r["penetration_gs_pct"]), _fmt(r["damage_mm"]), "–", _fmt(r["episode_cost"], 2),
                          _fmt(r["grade_A_pct"]), _fmt(r["grade_E_pct"])])
     for r in tradeoff_rows(summary):
         body.append([r["human"], _fmt(r["lmbda"], 2), str(r["margin"]), _fmt(r["safe_rate_pct"]),
