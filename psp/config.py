@@ -41,6 +41,9 @@ class ModelConfig:
     critic_hidden: list[int] = field(default_factory=lambda: [128])  # hidden widths of the value head
     share_encoder: bool = True  # one CNN for actor and critic (half the conv work)
     activation: str = "elu"  # activation of the heads
+    # initial action probabilities (11 values, normalised; null = uniform): the policy starts
+    # exploring with these frequencies (e.g. forward more often, so that rollouts reach bone)
+    action_prior: list[float] | None = None
 
 
 @dataclass
@@ -89,6 +92,7 @@ class AlgoConfig:
     """PPO schedule."""
 
     total_frames: int = 2_000_000  # env steps (all envs together) to collect
+    time_limit_s: float | None = None  # stop collecting after this many seconds (then save + evaluate)
     frames_per_batch: int = 4096  # env steps per collected batch (a multiple of the env's batch size)
     ppo_epochs: int = 4  # passes over each batch
     minibatch_size: int = 1024  # samples per gradient step

@@ -526,7 +526,7 @@ class Trainer:
             )
             bar = tqdm(total=int(a.total_frames), initial=self.frames, unit="frame", dynamic_ncols=True,
                        disable=not cfg.logger.progress_bar, desc=f"{self.protocol.name}:{self.protocol.tag}")
-            t_collect = time.perf_counter()
+            t_collect = t_start = time.perf_counter()
             try:
                 for data in collector:
                     t0 = time.perf_counter()
@@ -548,6 +548,9 @@ class Trainer:
                     bar.set_postfix(fps=f"{m['time/frames_per_s']:.0f}", reward=f"{m['train/reward']:.3f}",
                                     safe=f"{last.get('train/safe_rate', float('nan')):.2f}",
                                     pen=f"{last.get('train/penetration_mm', float('nan')):.1f}")
+                    if a.time_limit_s is not None and time.perf_counter() - t_start > a.time_limit_s:
+                        log.warning("algo.time_limit_s=%s reached at %d frames: stopping", a.time_limit_s, self.frames)
+                        break
                     t_collect = time.perf_counter()
             finally:
                 bar.close()

@@ -1,5 +1,6 @@
 # PPO with GAE (torchrl ClipPPOLoss + GAE; keys under loss/gae are their keywords).
 total_frames: 2000000
+time_limit_s: null         # seconds; stop early (save + evaluate) when reached
 frames_per_batch: 4096     # a multiple of env.num_envs
 ppo_epochs: 4
 minibatch_size: 1024
@@ -8,10 +9,10 @@ lr_schedule: linear        # constant | linear | cosine
 lr_end_factor: 0.1
 adam_eps: 1.0e-5
 max_grad_norm: 0.5
-reward_scale: 1.0
+reward_scale: 0.1          # returns of ~50 mm of bone -> ~5: keeps the critic targets O(1)
 loss:
   clip_epsilon: 0.2
-  entropy_coeff: 0.01
+  entropy_coeff: 0.005
   critic_coeff: 0.5
   loss_critic_type: smooth_l1
   normalize_advantage: true

@@ -15,3 +15,7 @@ actor_hidden: [128]
 critic_hidden: [128]
 share_encoder: true
 activation: elu
+# initial action probabilities (0 forward, 1 backward, 2/3 +-y, 4/5 +-z, 6/7 +-beta, 8/9 +-gamma,
+# 10 none): a uniform policy never reaches bone (forward and backward cancel), so exploration
+# starts forward-biased, with the rotations that align the drill (docs/training.md)
+action_prior: [0.25, 0.05, 0.05, 0.05, 0.05, 0.05, 0.075, 0.075, 0.1, 0.1, 0.05]

@@ -48,6 +48,7 @@ def make_actor_critic(
     activation: str = "elu",
     num_actions: int = NUM_ACTIONS,
     obs_key: str = OBS_KEY,
+    action_prior: Sequence[float] | None = None,
 ) -> ActorCritic:
     """Build actor, critic and value network.
 
@@ -59,13 +60,21 @@ def make_actor_critic(
         activation: activation of the heads.
         num_actions: size of the categorical action space.
         obs_key: observation key, uint8[*B, X, Y, Z].
+        action_prior: initial action probabilities (normalised here); the policy head's bias
+            starts at log(prior), so the first rollouts explore with these frequencies instead
+            of uniformly (the last layer's weights start near 0). None = uniform.
     """
     encoder = encoder_factory()
     feat = encoder.feature_dim
     encode = TensorDictModule(encoder, in_keys=[obs_key], out_keys=[FEATURES_KEY])
-    policy_head = TensorDictModule(
-        mlp(feat, actor_hidden, num_actions, activation, out_std=0.01), in_keys=[FEATURES_KEY], out_keys=["logits"]
-    )
+    head = mlp(feat, actor_hidden, num_actions, activation, out_std=0.01)
+    if action_prior is not None:
+        prior = torch.as_tensor(list(action_prior), dtype=torch.float32)
+        if prior.shape != (num_actions,) or not bool((prior > 0).all()):
+            raise ValueError(f"action_prior needs {num_actions} positive values, got {list(action_prior)}")
+        with torch.no_grad():
+            head[-1].bias.copy_(torch.log(prior / prior.sum()))
+    policy_head = TensorDictModule(head, in_keys=[FEATURES_KEY], out_keys=["logits"])
     actor = ProbabilisticActor(
         TensorDictSequential(encode, policy_head),
         in_keys=["logits"],

@@ -72,7 +72,7 @@ def make_agent(
 
     Args:
         model: ``ModelConfig``-like section (encoder, actor_hidden, critic_hidden,
-            share_encoder, activation).
+            share_encoder, activation, action_prior).
         safety: ``SafetyConfig``-like section (num_heads, hidden, activation, share_encoder,
             encoder, scale_mm, lmbda, margin, margin_mode, ...).
         margin_by_region: forward step (mm) per tip-region index, needed when
@@ -91,6 +91,7 @@ def make_agent(
         activation=model.activation,
         num_actions=num_actions,
         obs_key=obs_key,
+        action_prior=None if model.action_prior is None else list(model.action_prior),
     )
     if safety.share_encoder:
         encoder = ac.encoder  # the actor's GridEncoder (features detached)

@@ -64,3 +64,15 @@ def test_shared_critic_reads_the_actor_pass_features():
     td2 = td.clone()
     agent.actor.get_dist(td2)  # what ClipPPOLoss does first
     assert torch.allclose(agent.critic(td2)["state_value"], expected)
+
+
+def test_action_prior_sets_initial_probabilities():
+    prior = [5.0] + [1.0] * 10  # forward 5/15 = 1/3, every other action 1/15
+    agent = make_agent(GRID, _cpu_model(action_prior=prior), SafetyConfig())
+    probs = torch.softmax(agent.actor(_td())["logits"], -1)
+    expected = torch.tensor(prior) / sum(prior)
+    assert torch.allclose(probs, expected.expand_as(probs), atol=0.01)
+    import pytest
+
+    with pytest.raises(ValueError, match="action_prior needs 11 positive values"):
+        make_agent(GRID, _cpu_model(action_prior=[1.0, 2.0]), SafetyConfig())

@@ -1,0 +1,172 @@
+"""psp.train: config checks, the smoke experiment end to end, resume, bad checkpoints.
+
+The smoke run (tiny observation grid, one level, a few thousand frames) is the contract of
+issue 5: it finishes in under a minute on CPU and leaves a complete run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+
+from psp import runs
+from psp.models import make_agent
+from psp.train import prepare_run, resolve_protocol, train, typed
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
+
+
+def _compose(*overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+# --- config ---------------------------------------------------------------------------------
+
+
+def test_default_config_composes_and_is_typed():
+    cfg = typed(_compose("+experiment=individual", "human=Duke"))
+    assert cfg.protocol == "individual" and cfg.human == "Duke"
+    assert cfg.safety.num_heads == 5 and cfg.safety.filter_during_training is False
+    assert cfg.env is not None and cfg.anatomy.humans
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [("algo.lrr=1", "lrr"), ("safety.num_head=3", "num_head"), ("model.encoder.chanels=[1]", "chanels")],
+)
+def test_typo_fails_naming_the_key(override, key):
+    with pytest.raises(ConfigCompositionException) as err:
+        _compose(override)
+    assert key in str(err.value) or key in str(err.value.__cause__)
+
+
+def test_wrong_type_fails_naming_the_key():
+    with pytest.raises(ConfigCompositionException) as err:
+        _compose("algo.total_frames=many")
+    text = f"{err.value} {err.value.__cause__}"
+    assert "algo.total_frames" in text and "many" in text
+
+
+def test_protocols_require_and_check_their_human():
+    with pytest.raises(ValueError, match=r"individual needs the human .*human=<one of \['Duke'"):
+        resolve_protocol(typed(_compose("+experiment=individual")))
+    with pytest.raises(ValueError, match="human='Nobody' is not an available human"):
+        resolve_protocol(typed(_compose("+experiment=individual", "human=Nobody")))
+    with pytest.raises(ValueError, match="crossval needs the held-out human"):
+        resolve_protocol(typed(_compose("+experiment=crossval")))
+    with pytest.raises(ValueError, match="holdout='Bob' is not an available human"):
+        resolve_protocol(typed(_compose("+experiment=crossval", "holdout=Bob")))
+    p = resolve_protocol(typed(_compose("+experiment=crossval", "holdout=Fats")))
+    assert p.eval_humans == ("Fats",) and "Fats" not in p.train_humans and len(p.train_humans) == 4
+    assert p.augment
+    p = resolve_protocol(typed(_compose("+experiment=individual", "human=Duke")))
+    assert p.train_humans == p.eval_humans == ("Duke",) and not p.augment
+
+
+def test_run_folder_pattern():
+    from hydra.core.global_hydra import GlobalHydra
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["+experiment=crossval", "holdout=Fats", "seed=3"], return_hydra_config=True)
+        run_dir = cfg.hydra.run.dir
+    GlobalHydra.instance().clear()
+    name = Path(run_dir).name
+    protocol, human, seed, stamp = name.split("__")
+    assert (protocol, human, seed) == ("crossval", "Fats", "3") and len(stamp) == len("20250101-120000")
+
+
+# --- smoke run, resume ----------------------------------------------------------------------
+
+
+def _run(args: list[str], timeout: float = 120.0) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_SILENT": "true"}
+    return subprocess.run([sys.executable, "-m", "psp.train", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> tuple[Path, float]:
+    run_dir = tmp_path_factory.mktemp("smoke") / "run"
+    t0 = time.perf_counter()
+    out = _run(["+experiment=smoke", f"hydra.run.dir={run_dir}"])
+    wall = time.perf_counter() - t0
+    assert out.returncode == 0, out.stderr[-3000:]
+    return run_dir, wall
+
+
+def test_smoke_leaves_a_complete_run_folder(smoke_run):
+    run_dir, wall = smoke_run
+    assert wall < 60.0, f"smoke run took {wall:.0f} s"
+    for f in ("config.yaml", "git.txt", "git.diff", "eval.json", "checkpoints/last.pt", ".hydra/config.yaml"):
+        assert (run_dir / f).is_file(), f
+    metrics = runs.read_metrics(run_dir)
+    for name in ("train/reward", "train/cost", "train/loss_objective", "train/loss_critic", "train/kl_approx",
+                 "train/clip_fraction", "train/explained_variance", "safety/mse", "safety/intervention_rate",
+                 "time/frames_per_s"):
+        assert name in metrics, name
+    steps = metrics["train/reward"][0]
+    assert steps == sorted(steps) and steps[-1] > 0  # stepped by collected frames
+    result = json.loads((run_dir / "eval.json").read_text())
+    for policy in ("without_filter", "with_filter"):
+        for k in ("safe_rate", "penetration_mm", "damage_mm"):
+            assert k in result[policy]
+    assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run missing"
+
+
+def test_smoke_checkpoint_loads_into_a_fresh_agent(smoke_run):
+    run_dir, _ = smoke_run
+    state = runs.load_checkpoint(run_dir)
+    cfg = typed(state["config"])
+    assert state["frames"] == cfg.algo.total_frames
+    agent = make_agent(state["grid_shape"], cfg.model, cfg.safety)
+    runs.load_module_state(agent.modules(), state["modules"], "last.pt")
+    obs = torch.zeros(2, *state["grid_shape"], dtype=torch.uint8)
+    from tensordict import TensorDict
+
+    assert agent.policy(True)(TensorDict(observation=obs, batch_size=[2]))["action"].shape == (2,)
+
+
+def test_resume_continues_from_last_checkpoint(smoke_run):
+    run_dir, _ = smoke_run
+    before = runs.load_checkpoint(run_dir)
+    first_steps = runs.read_metrics(run_dir)["train/reward"][0]
+    target = 2 * before["frames"]
+    out = _run([f"resume={run_dir}", f"algo.total_frames={target}", "logger.mode=disabled"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    after = runs.load_checkpoint(run_dir)
+    assert after["frames"] == target and after["batches"] == 2 * before["batches"]
+    steps = runs.read_metrics(run_dir)["train/reward"][0]
+    assert steps[: len(first_steps)] == first_steps and steps[-1] == target  # appended, not restarted
+    assert (run_dir / "resume_1.yaml").is_file()
+    assert f"total_frames: {before['frames']}" in (run_dir / "config.yaml").read_text()
+
+
+def test_corrupt_or_incompatible_checkpoint_fails_clearly(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    cfg = _compose("+experiment=smoke", f"resume={tmp_path}")
+    # no config.yaml in the folder
+    with pytest.raises(runs.CheckpointError, match="no config.yaml there"):
+        prepare_run(cfg, tmp_path)
+    (tmp_path / "config.yaml").write_text((run_dir / "config.yaml").read_text())
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
+    cfg = prepare_run(cfg, tmp_path, overrides=["logger.mode=disabled"])
+    with pytest.raises(runs.CheckpointError, match="corrupt or truncated"):
+        train(cfg, tmp_path)
+    # a checkpoint from a different model
+    state = runs.load_checkpoint(run_dir)
+    state["modules"] = {k: v for k, v in state["modules"].items() if "ensemble" not in k}
+    runs.save_checkpoint(tmp_path, "last", state)
+    with pytest.raises(runs.CheckpointError, match="does not fit the current model"):
+        train(cfg, tmp_path)
