@@ -11,6 +11,7 @@ import sys
 # name -> (module, one-line description)
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "sim": ("psp.bench.sim", "batched simulator vs the numpy reference: drill-steps/s and bytes per drill"),
+    "train": ("psp.bench.train", "end-to-end training frames/s (collect + PPO + safety update) per preset"),
 }
 
 
