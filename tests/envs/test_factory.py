@@ -80,3 +80,15 @@ def test_conf_env_presets_build(preset, instances):
     env = make_env(cfg, instances, num_envs=2, horizon=3)
     td = env.rand_step(env.reset())
     assert td["next", "observation"].shape[1:] == tuple(env.sim.config.obs_shape)
+
+
+def test_drill_env_is_hydra_instantiable(instances):
+    """Config keys are constructor keywords: ``_target_: psp.envs.DrillEnv`` works directly too.
+    (Instances are dataclasses holding arrays, which Hydra would try to turn into config nodes
+    if passed to ``instantiate``: build a partial and call it with them.)"""
+    from hydra.utils import instantiate
+
+    node = OmegaConf.create({"_target_": "psp.envs.DrillEnv", "num_envs": 2, "horizon": 4, "obs_shape": [8, 8, 4],
+                             "obs_cell": 8.0, "validate": False})
+    env = instantiate(node, _partial_=True, _convert_="all")(instances)
+    assert isinstance(env, DrillEnv) and env.batch_size == (2,) and env.sim.config.horizon == 4 and not env.validate
