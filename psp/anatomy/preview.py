@@ -68,8 +68,10 @@ def _drill_length_in_grid(grid: LabelGrid, inst: Instance, length: float = 200.0
     return t_max
 
 
-def _draw_gs(ax, grid: LabelGrid, inst: Instance, dims: tuple[int, int], with_label: bool) -> None:
-    """Project one GS drill on the plane spanned by world axes ``dims``."""
+def _draw_gs(ax, grid: LabelGrid, inst: Instance, dims: tuple[int, int], with_label: bool,
+             walls: bool = True) -> None:
+    """Project one GS drill on the plane spanned by world axes ``dims`` (axis dashed, walls,
+    entry o, exit x; ``walls=False``: the axis and the two points only)."""
     g = inst.gs
     u = np.asarray(g.direction)
     back = _drill_length_in_grid(grid, inst)
@@ -88,10 +90,11 @@ def _draw_gs(ax, grid: LabelGrid, inst: Instance, dims: tuple[int, int], with_la
     tail = tip - back * n * pu
     label = f"GS {inst.side} (d = {g.d_mm:.1f} mm)" if with_label else None
     ax.plot([tip[0], tail[0]], [tip[1], tail[1]], color=col, lw=1.0, ls="--", label=label)
-    for sgn in (1, -1):
+    for sgn in (1, -1) if walls else ():
         ax.plot([tip[0] + sgn * perp[0], tail[0] + sgn * perp[0]], [tip[1] + sgn * perp[1], tail[1] + sgn * perp[1]],
                 color=col, lw=1.2)
-    ax.plot([tip[0] - perp[0], tip[0] + perp[0]], [tip[1] - perp[1], tip[1] + perp[1]], color=col, lw=1.2)
+    if walls:
+        ax.plot([tip[0] - perp[0], tip[0] + perp[0]], [tip[1] - perp[1], tip[1] + perp[1]], color=col, lw=1.2)
     ax.plot(g.entry[a], g.entry[b], "o", mfc="none", mec=col, ms=6)
     ax.plot(g.exit[a], g.exit[b], "x", color=col, ms=6)
 
@@ -194,7 +197,9 @@ def render_slices(instances: Sequence[Instance], out_dir: str | os.PathLike, ist
         plane, _ = _slice(grid, axis, coord)
         _label_image(ax, grid, plane, dims)
         for inst in drawn:
-            _draw_gs(ax, grid, inst, dims, with_label=True)
+            # the coronal view shows each drill's cut through the plane; its projected walls
+            # would only cross the picture
+            _draw_gs(ax, grid, inst, dims, with_label=True, walls=name != "coronal")
             if name == "coronal":
                 _draw_crossing(ax, inst, axis, coord, dims)
         a, b = dims
@@ -218,7 +223,9 @@ def render_slices(instances: Sequence[Instance], out_dir: str | os.PathLike, ist
         f"sagittal {i.gs.sagittal_deg:.0f} deg, pen {i.gs.ideal_penetration_mm:.0f}, dam {i.gs.ideal_damage_mm:.0f} mm"
         for i in instances)
     for view in views:
-        fig, ax = plt.subplots(figsize=(6.0, 6.4))
+        a, b = view[3]
+        aspect = float(np.clip((hi[b] - lo[b]) / max(hi[a] - lo[a], 1e-6), 0.3, 2.0))
+        fig, ax = plt.subplots(figsize=(6.0, 6.0 * aspect + 1.6))
         draw(ax, view)
         legend(fig, [ax])
         fig.suptitle(f"{instances[0].human} {instances[0].level}", fontsize=10)

@@ -116,10 +116,10 @@ def check_targets(rows: Sequence[dict]) -> list[Check]:
         if h.lower() == PW_TARGET_HUMAN.lower():
             for lv, pw in _level_means(rows, h, "pw_mm"):
                 checks.append(_rel_check(f"{h} {lv} PW", pw, LITERATURE_PW_MM[lv], PW_TOLERANCE))
+        # (the pedicle axis's angle is shown, not checked: the widest cylinder's axis is only
+        # fixed to a few degrees in a pedicle that flares at both ends)
         trends = [("pw_mm", "PW", PW_TREND_TOLERANCE_MM),
                   ("transverse_deg", "transverse angle", ANGLE_TREND_TOLERANCE_DEG)]
-        if all(r.get("pedicle_transverse_deg") is not None for r in mine):
-            trends.append(("pedicle_transverse_deg", "pedicle-axis transverse angle", ANGLE_TREND_TOLERANCE_DEG))
         for key, what, tol in trends:
             means = _level_means(rows, h, key)
             if len(means) >= 2:
@@ -132,8 +132,7 @@ def check_targets(rows: Sequence[dict]) -> list[Check]:
 def _trend_text(rows: Sequence[dict], check_name: str) -> str:
     """'8.1, 8.6, ...' level means behind a trend check (named '<human> <what> increasing ...')."""
     human = check_name.split(" ")[0]
-    key = ("pw_mm" if " PW increasing" in check_name else
-           "pedicle_transverse_deg" if "pedicle-axis" in check_name else "transverse_deg")
+    key = "pw_mm" if " PW increasing" in check_name else "transverse_deg"
     return ", ".join(f"{v:.1f}" for _, v in _level_means(rows, human, key))
 
 
