@@ -1,17 +1,206 @@
+"""Contracts of the batched simulator: shapes, determinism, partial resets, motion, grouping,
+scaling, invariants, bad input. Geometry is the slab of tests/sim/synthetic.py."""
+
+import math
+
+import numpy as np
+import pytest
 import torch
 
-from psp.sim import OUTPUT_KEYS, SimConfig, Simulator
+from psp.sim import OUTPUT_KEYS, InstanceSampler, SimConfig, Simulator
+from psp.sim.damage import damage_count
+from psp.sim.frames import frame_from_direction
+from psp.sim.motion import draw_unit_noise
+from psp.sim.state import tensor_fields
 from tests.sim.synthetic import slab_anatomy
 
+D = 2.0 * math.sqrt(32.0 / math.pi)  # area 32 mm^2 (see test_worked.py)
 
-def test_reset_and_step_shapes():
-    sim = Simulator(slab_anatomy(), SimConfig())
-    g = torch.Generator().manual_seed(0)
-    state, out = sim.initial_state(5, g)
-    assert set(OUTPUT_KEYS) <= set(out)
-    for _ in range(3):
-        state, out = sim.step(state, torch.zeros(5, dtype=torch.int64), g)
+
+@pytest.fixture(scope="module")
+def inst():
+    return slab_anatomy(d_mm=D, nogo_center_x=-12.0)
+
+
+@pytest.fixture(scope="module")
+def sim(inst):
+    return Simulator(inst, SimConfig(obs_shape=(8, 8, 4), obs_cell=8.0, obs_center=(16.0, 0.0, 0.0)))
+
+
+def straight(n, x=10.0, y=75.3):
+    tip = torch.tensor([[x, y, 0.0]]).expand(n, 3).clone()
+    return tip, frame_from_direction(torch.tensor([[0.0, 1.0, 0.0]])).expand(n, 3, 3).clone()
+
+
+def rollout(sim, seed, n=4, steps=4):
+    g = torch.Generator().manual_seed(seed)
+    state, out = sim.initial_state(n, g)
+    outs = [out]
+    for _ in range(steps):
+        state, out = sim.step(state, torch.randint(0, 11, (n,), generator=g), g)
+        outs.append(out)
+    return state, outs
+
+
+def test_outputs_have_the_documented_shapes(sim):
+    state, outs = rollout(sim, 0, n=5, steps=2)
+    out = outs[-1]
+    assert set(OUTPUT_KEYS) | {"observation"} == set(out)
     for k in OUTPUT_KEYS:
         assert out[k].shape == (5,), k
-    assert out["observation"].shape == (5, 32, 32, 16) and out["observation"].dtype == torch.uint8
-    assert (out["step"] == 3).all()
+    for k in ("reward", "r_bone", "r_dam", "r_enter", "r_recover", "cost", "safe_distance", "penetration_mm",
+              "damage_mm"):
+        assert out[k].dtype == torch.float32, k
+    for k in ("tip_region", "tip_label", "step"):
+        assert out[k].dtype == torch.int64, k
+    assert out["safe"].dtype == out["truncated"].dtype == out["on_target_side"].dtype == torch.bool
+    assert out["observation"].shape == (5, 8, 8, 4) and out["observation"].dtype == torch.uint8
+    assert (out["step"] == 2).all() and state.rot.shape == (5, 3, 3)
+    w = sim.config.reward_weights
+    assert torch.allclose(out["reward"], w[0] * out["r_bone"] + w[1] * out["r_dam"] + w[2] * out["r_enter"]
+                          + w[3] * out["r_recover"])
+
+
+def test_same_seed_same_rollout(sim):
+    s1, o1 = rollout(sim, 7)
+    s2, o2 = rollout(sim, 7)
+    s3, _ = rollout(sim, 8)
+    for name in tensor_fields():
+        assert torch.equal(getattr(s1, name), getattr(s2, name)), name
+    for a, b in zip(o1, o2, strict=True):
+        for k in a:
+            assert torch.equal(a[k], b[k]), k
+    assert not torch.equal(s1.tip, s3.tip)
+
+
+def test_partial_reset_touches_only_masked_drills(sim):
+    g = torch.Generator().manual_seed(0)
+    tip, rot = straight(3)
+    state, _ = sim.initial_state(3, g, instance=torch.zeros(3, dtype=torch.int64), tip=tip, rot=rot)
+    assert (state.damage_voxels == 30 * 32).all()  # 30 mm of muscle, 32 voxel centres per layer
+    before = state.clone()
+    mask = torch.tensor([False, True, False])
+    state, out = sim.reset(state, mask, g)
+    keep = ~mask
+    for name in tensor_fields():
+        a, b = getattr(state, name)[keep], getattr(before, name)[keep]
+        assert torch.equal(a, b), name
+    assert state.step[1] == 0 and state.tip[1, 1] < 20.0  # new start pose in the air above the skin
+    # the reset drill's record was cleared: it starts in the air, nothing damaged
+    assert state.damage_voxels[1] == 0 and int(damage_count(state.record, sim.num_preserve)[1]) == 0
+    with pytest.raises(ValueError, match="mask"):
+        sim.reset(state, torch.ones(2, dtype=torch.bool), g)
+
+
+def test_motion_follows_the_table(sim):
+    g = torch.Generator().manual_seed(0)
+    zero = torch.zeros(4, 5)
+    # tips in air (y = 10), soft (45), cortical (60.5), cancellous (75.3)
+    tip = torch.tensor([[10.0, y, 0.0] for y in (10.0, 45.0, 60.5, 75.3)])
+    rot = frame_from_direction(torch.tensor([[0.0, 1.0, 0.0]])).expand(4, 3, 3)
+    state, out = sim.initial_state(4, g, instance=torch.zeros(4, dtype=torch.int64), tip=tip, rot=rot)
+    assert out["tip_region"].tolist() == [0, 1, 2, 3]
+    s1, _ = sim.step(state, torch.zeros(4, dtype=torch.int64), unit_noise=zero)  # forward
+    assert torch.allclose(s1.tip[:, 1] - tip[:, 1], torch.tensor([5.0, 4.0, 1.0, 2.0]))
+    s2, _ = sim.step(state, torch.full((4,), 2), unit_noise=zero)  # +y: only in air and soft tissue
+    assert torch.allclose((s2.tip - tip) @ state.rot[0][:, 1], torch.tensor([2.0, 0.4, 0.0, 0.0]), atol=1e-5)
+    # +beta turns e_x toward -e_z: e_x' = cos(b) e_x - sin(b) e_z (b = 0.05 in air)
+    s3, _ = sim.step(state, torch.full((4,), 6), unit_noise=zero)
+    ex, ez = state.rot[0][:, 0], state.rot[0][:, 2]
+    assert torch.allclose(s3.rot[0][:, 0], math.cos(0.05) * ex - math.sin(0.05) * ez, atol=1e-6)
+    assert torch.allclose(s3.tip, tip)  # rotations turn B about the tip
+    # +gamma turns e_x toward e_y (0.004 in soft tissue)
+    s4, _ = sim.step(state, torch.full((4,), 8), unit_noise=zero)
+    ey = state.rot[1][:, 1]
+    assert torch.allclose(s4.rot[1][:, 0], math.cos(0.004) * state.rot[1][:, 0] + math.sin(0.004) * ey, atol=1e-6)
+    # noise: unit draws of 1 add the noise row of the tip's region to every DOF
+    s5, _ = sim.step(state, torch.full((4,), 10), unit_noise=torch.ones(4, 5))
+    assert torch.allclose((s5.tip - tip) @ state.rot[0][:, 0], torch.tensor([0.15, 0.4, 0.1, 0.2]), atol=1e-5)
+    u = draw_unit_noise(100_000, torch.Generator().manual_seed(0))
+    # g + u: mean 0, variance 1 + 1/3
+    assert abs(u.mean().item()) < 0.01 and abs(u.var().item() - 4.0 / 3.0) < 0.02
+
+
+def test_groups_and_chunks_do_not_change_results():
+    # two diameters -> two disk classes; results per drill equal to running it alone
+    a = slab_anatomy(d_mm=5.0)
+    b = slab_anatomy(d_mm=9.0)
+    inst = [a[0], b[0]]  # different grids, one class each
+    cfg = SimConfig(observation=False, chunk=2)
+    sim = Simulator(inst, cfg)
+    assert len(sim.class_disk) == 2
+    tip = torch.tensor([[10.0, 50.3, 0.0], [8.0, 70.3, 1.0], [10.0, 90.3, -1.0], [5.0, 97.3, 2.0], [0.0, 80.0, 0.0]])
+    rot = frame_from_direction(torch.tensor([[0.0, 1.0, 0.0], [0.1, 1.0, 0.0], [0.0, 1.0, 0.2], [0.0, 1.0, 0.0],
+                                             [0.2, 1.0, -0.1]]))
+    inst_idx = torch.tensor([0, 1, 1, 0, 1])
+    g = torch.Generator().manual_seed(0)
+    _, batched = sim.initial_state(5, g, instance=inst_idx, tip=tip, rot=rot)
+    alone = Simulator(inst, SimConfig(observation=False, chunk=1))
+    for i in range(5):
+        _, o = alone.initial_state(1, g, instance=inst_idx[i:i + 1], tip=tip[i:i + 1], rot=rot[i:i + 1])
+        for k in ("penetration_mm", "damage_mm", "safe_distance", "cost"):
+            assert o[k][0].item() == pytest.approx(batched[k][i].item(), abs=1e-5), (i, k)
+
+
+def test_anatomy_scaling_stretches_the_slab(inst):
+    sim = Simulator(inst, SimConfig(observation=False))
+    g = torch.Generator().manual_seed(0)
+    # a straight drill through the whole cancellous slab (38 mm, y in [61, 99)): tip at 102.3 in free
+    # tissue behind the far cortex -> unsafe (broke through) but penetration = slab depth
+    tip, rot = straight(2, y=102.3)
+    scale = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.1, 1.0]])
+    # the scaled slab is centred on the bone box centre (y = 80): it spans 80 +- 1.1 * 19 -> tip further out
+    tip[1, 1] = 80.0 + 1.1 * 22.3
+    _, out = sim.initial_state(2, g, instance=torch.zeros(2, dtype=torch.int64), scale=scale, tip=tip, rot=rot)
+    b = out["penetration_mm"]
+    assert abs(b[0].item() - 38.0) <= sim.h and abs(b[1].item() - 1.1 * 38.0) <= sim.h
+    # damage: muscle 30 mm -> 33 mm along y; voxel volume x 1.1 in the formula
+    assert abs(out["damage_mm"][1].item() / out["damage_mm"][0].item() - 1.1) < 0.05
+
+
+def test_safe_distance_is_zero_exactly_when_unsafe(sim):
+    _, outs = rollout(sim, 3, n=16, steps=12)
+    for out in outs:
+        assert torch.equal(out["safe_distance"] == 0, out["cost"] == 1)
+        assert ((out["safe_distance"] >= 0) & (out["safe_distance"] <= sim.config.l_max)).all()
+        assert (out["damage_mm"] >= 0).all() and (out["penetration_mm"] >= 0).all()
+    # damage never decreases within an episode (a union); r_dam = m_(t-1) - m_t <= 0
+    dm = torch.stack([o["damage_mm"] for o in outs])
+    assert (dm[1:] >= dm[:-1] - 1e-5).all()
+    assert all((o["r_dam"] <= 1e-6).all() for o in outs[1:])
+
+
+def test_state_memory_and_device_move(sim):
+    state, _ = rollout(sim, 0, n=3, steps=1)
+    assert sim.state_bytes_per_drill() < 2**20
+    moved = state.to("cpu")
+    assert torch.equal(moved.record, state.record) and moved.groups is not None
+
+
+def test_sampler_weights_and_scales(inst):
+    s = InstanceSampler([0.0, 1.0], scale_range=(0.9, 1.1))
+    idx, scale = s.sample(1000, torch.Generator().manual_seed(0))
+    assert (idx == 1).all() and (scale >= 0.9).all() and (scale <= 1.1).all() and scale.std() > 0.03
+    s = InstanceSampler.from_instances(inst, sides=["right"])
+    assert s.weights.tolist() == [0.0, 1.0]
+    u = InstanceSampler(num_instances=4).sample(8000, torch.Generator().manual_seed(1))[0]
+    assert (np.abs(np.bincount(u.numpy(), minlength=4) / 8000 - 0.25) < 0.03).all()
+    with pytest.raises(ValueError, match="humans"):
+        InstanceSampler.from_instances(inst, humans=["nobody"])
+    with pytest.raises(ValueError, match="weights"):
+        InstanceSampler([0.0, 0.0])
+    with pytest.raises(ValueError, match="max_scale"):
+        Simulator(inst, sampler=InstanceSampler([1.0, 1.0], scale_range=(0.8, 1.3)))
+
+
+def test_bad_config_is_refused(inst):
+    with pytest.raises(ValueError, match="obs_shape"):
+        SimConfig(obs_shape=(0, 4, 4))
+    with pytest.raises(ValueError, match="motion_scale"):
+        SimConfig(motion_scale=[[1.0] * 5] * 3)
+    with pytest.raises(ValueError, match="start_height"):
+        SimConfig(start_height=(10.0, 5.0))
+    with pytest.raises(TypeError, match="unknown Simulator settings"):
+        Simulator(inst, horizont=3)
+    with pytest.raises(ValueError, match="at least one"):
+        Simulator([])
