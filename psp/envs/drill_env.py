@@ -40,9 +40,9 @@ float[N, 3]) instead of the drawn ones (evaluation from fixed poses, tests).
 Randomness: one ``torch.Generator`` on ``device``, created in ``__init__`` from ``seed`` and
 re-seeded by ``set_seed``; the same seed and the same actions give the same rollout.
 
-Validation (``validate=True``, the default): the action's dtype, shape and range are checked in
-``_step`` (one reduction and one host sync per step); the ``_reset`` mask's dtype and shape
-always, and reset poses always (finite, orthonormal). ``validate=False`` removes the per-step
+Validation (``validate=True``, the default): the action's dtype, shape and range and the current
+pose's finiteness are checked in ``_step`` (one reduction and one host sync per step); the
+``_reset`` mask's dtype and shape always, and reset poses always (finite, orthonormal). ``validate=False`` removes the per-step
 sync for speed once a policy is known to be correct.
 """
 
@@ -282,21 +282,32 @@ class DrillEnv(EnvBase):
         state = self.state
         action = tensordict.get("action")
         if self.validate:
-            action = self._check_action(action)
+            action = self._check_action(action, state)
         state, out = self.sim.step(state, action.reshape(self.num_envs), self._generator)
         self._state = state
         return self._pack(state, out, reward=True)
 
-    def _check_action(self, action: torch.Tensor) -> torch.Tensor:
+    def _check_action(self, action: torch.Tensor, state: SimState | None = None) -> torch.Tensor:
+        """Action dtype / shape (free) and range, plus the current pose's finiteness: one
+        reduction and one host sync for both."""
         n = self.num_envs
         if action.is_floating_point() or action.dtype == torch.bool or action.is_complex():
             raise TypeError(f'"action" must be an integer tensor (indices 0..{NUM_ACTIONS - 1}), got {action.dtype}')
         if tuple(action.shape) not in ((n,), (n, 1)):
             raise ValueError(f'"action" must have shape [{n}] (one index per env), got {list(action.shape)}')
-        bad = (action < 0) | (action >= NUM_ACTIONS)
-        if bool(bad.any()):  # the one host sync of a validated step
-            raise ValueError(f'"action" values must lie in 0..{NUM_ACTIONS - 1}; got '
-                             f"{sorted(set(action[bad].tolist()))} (envs {bad.nonzero()[:, 0].tolist()[:10]})")
+        bad = ((action < 0) | (action >= NUM_ACTIONS)).reshape(n)
+        if state is not None:
+            nan_pose = ~(torch.isfinite(state.tip).all(-1) & torch.isfinite(state.rot).flatten(1).all(-1))
+            flag = bad | nan_pose
+        else:
+            nan_pose, flag = None, bad
+        if bool(flag.any()):  # the one host sync of a validated step
+            if bool(bad.any()):
+                a = action.reshape(n)
+                raise ValueError(f'"action" values must lie in 0..{NUM_ACTIONS - 1}; got '
+                                 f"{sorted(set(a[bad].tolist()))} (envs {bad.nonzero()[:, 0].tolist()[:10]})")
+            raise FloatingPointError(f"the drill pose of env(s) {nan_pose.nonzero()[:, 0].tolist()[:10]} is NaN or "
+                                     "inf: reset them (a reset pose is checked; a non-finite state is a simulator bug)")
         return action
 
     def to(self, device: torch.device | str) -> DrillEnv:

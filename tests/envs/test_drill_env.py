@@ -140,6 +140,11 @@ def test_bad_action(instances):
         env.step(td)
     with pytest.raises(ValueError, match="shape"):
         env._check_action(torch.zeros(3, 11, dtype=torch.int64))
+    # a pose that became non-finite is caught before it is stepped again
+    env._state.tip[2, 1] = math.inf
+    td["action"] = torch.tensor([0, 1, 2])
+    with pytest.raises(FloatingPointError, match=r"env\(s\) \[2\]"):
+        env.step(td)
 
 
 def test_bad_reset_mask(instances):
