@@ -10,7 +10,7 @@ Under the folder (searched recursively):
 - any other ``results.csv`` (scripted references ``evaluations/gs_follower__Duke/...``, the
   jobs of a ``-m safety.lmbda=...`` multirun).
 
-Rows are de-duplicated by (source, policy, human, filter, lambda, role), the newest file
+Rows are de-duplicated by (source, policy, human, filter, lambda, role, seed), the newest file
 winning. When one (source, human) has "with_filter" rows at several lambdas (a lambda
 multirun), the one at the run's configured ``safety.lmbda`` stays "with_filter" (the smallest
 lambda when the run's config is not found) and the others become "sweep" rows of the trade-off.
@@ -60,7 +60,8 @@ def find_results(root: str | Path) -> list[Path]:
 def _key(r: Mapping) -> tuple:
     lm = r.get("lmbda")
     lm = "" if lm is None or (isinstance(lm, float) and math.isnan(lm)) else f"{float(lm):g}"
-    return (str(r["source"]), str(r["policy"]), str(r["human"]), int(r["filter"] or 0), lm, str(r["role"]))
+    return (str(r["source"]), str(r["policy"]), str(r["human"]), int(r["filter"] or 0), lm, str(r["role"]),
+            r.get("seed"))
 
 
 def _configured_lmbda(root: Path, source: str) -> float | None:

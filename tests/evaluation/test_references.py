@@ -1,0 +1,66 @@
+"""The scripted reference rows on the synthetic humans (1 mm grids, few episodes for speed).
+
+gs_follower knows the anatomy: it aligns with the GS in air and soft tissue and drills to the GS
+exit, holding in a band of depth_margin .. depth_margin + 2 mm (the cancellous step) before it:
+safe in every episode and about 96-98 % of the ideal penetration (docs/evaluation.md). A random
+walk over 11 actions hardly reaches bone in 200 steps: near-zero penetration.
+"""
+
+import pytest
+import torch
+
+from psp.evaluation.evaluator import evaluate_scripted
+from psp.evaluation.tables import read_csv
+
+ANATOMY = {"_target_": "psp.anatomy.library.build_instances", "levels": ["L3"], "spacing": 1.0}
+ENV = {"observation": False}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _check_gs_follower(row):
+    assert row["safe_rate_pct"] == 100.0, row
+    assert 93.0 <= row["penetration_gs_pct"] <= 101.0, row
+    assert abs(row["penetration_mm"] - row["ideal_penetration_mm"]) <= 0.07 * row["ideal_penetration_mm"], row
+    assert row["angle_rad"] < 0.05 and row["entry_distance_mm"] < 2.0, row
+    assert row["grade_A_pct"] + row["grade_B_pct"] == 100.0, row  # inside the pedicle, at most a voxel out
+
+
+def test_gs_follower_and_random_on_duke_l3(tmp_path):
+    res = evaluate_scripted(["gs_follower", "random"], ["Duke"], ANATOMY, ENV, episodes=4, seed=0)
+    gs, rnd = res.summary
+    assert gs["policy"] == "gs_follower" and rnd["policy"] == "random"
+    _check_gs_follower(gs)
+    assert rnd["penetration_mm"] < 2.0, rnd
+    assert rnd["episodes"] == gs["episodes"] == 4
+
+
+@pytest.mark.slow
+def test_gs_follower_on_every_synthetic_human():
+    """All levels of all five humans. Horizon 300, not the SPEC's 200: behind Fats' 50 mm of fat and
+    Jeduk's 57 mm of muscle over L5 the side corrections in soft tissue (0.4 mm a step) and the
+    4 mm soft-tissue steps do not fit in 200 steps; measured at 200 steps (seed 1, 10 episodes):
+    Fats 92.6 %, Jeduk 91.5 % of the ideal (one Jeduk L5 episode stops at 36 %), the others 96-98 %;
+    at 300 steps every human reaches 96-98 %."""
+    humans = ["Duke", "Ella", "Fats", "Glenn", "Jeduk"]
+    res = evaluate_scripted(["gs_follower"], humans, {**ANATOMY, "levels": ["L1", "L2", "L3", "L4", "L5"]},
+                            {**ENV, "horizon": 300}, episodes=10, seed=1)
+    assert [r["human"] for r in res.summary] == humans
+    for row in res.summary:
+        _check_gs_follower(row)
+
+
+def test_results_round_trip_keeps_the_reference_rows(tmp_path):
+    from psp.evaluation.evaluator import write_results
+
+    res = evaluate_scripted(["random"], ["Duke"], ANATOMY, ENV, episodes=2, seed=0)
+    write_results(res, tmp_path, figures=False)
+    rows = read_csv(tmp_path / "results.csv")
+    assert rows[0]["role"] == "reference" and rows[0]["protocol"] == "scripted"
+    assert "| random | Duke |" in (tmp_path / "results.md").read_text()

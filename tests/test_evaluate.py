@@ -1,0 +1,115 @@
+"""python -m psp.evaluate end to end (subprocesses, as a user runs it): scripted policy, a run
+folder with a lambda sweep, bad input, a multirun through submitit's local executor + gather."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from psp.evaluation.config import _eval_dir
+from psp.evaluation.tables import SUMMARY_COLUMNS, read_csv
+from tests.evaluation.helpers import make_run
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["episodes=2", "anatomy.levels=[L3]", "figures=false"]
+
+
+def _run(module: str, args: list[str], timeout: float = 240.0) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_SILENT": "true", "HYDRA_FULL_ERROR": "1"}
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_default_output_folders():
+    assert _eval_dir("runs/r1", None, None, None, None) == "runs/r1/evaluation"
+    assert _eval_dir(None, "runs/r1/checkpoints/best.pt", None, None, None) == "runs/r1/evaluation"
+    assert _eval_dir(None, None, "gs_follower", ["Duke", "Ella"], None) == "evaluations/gs_follower__Duke+Ella"
+    assert _eval_dir(None, None, None, None, "multirun/t2") == "multirun/t2/table2"
+
+
+def test_scripted_policy(tmp_path):
+    out = _run("psp.evaluate", ["policy=gs_follower", "human=Duke", "env.horizon=10", *TINY,
+                                f"hydra.run.dir={tmp_path}"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = read_csv(tmp_path / "results.csv")
+    assert list(rows[0]) == list(SUMMARY_COLUMNS) and rows[0]["policy"] == "gs_follower"
+    assert "| gs_follower | Duke |" in out.stdout  # the table is printed too
+
+
+def test_run_folder_with_lambda_sweep_and_bad_input(tmp_path):
+    run = make_run(tmp_path / "individual__Duke__0__x")
+    out = _run("psp.evaluate", [f"run={run}", "episodes=2", "lambdas=[0,2]", "figure_episodes=2",
+                                f"hydra.run.dir={tmp_path / 'ev'}"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = read_csv(tmp_path / "ev" / "results.csv")
+    assert [(r["role"], r["lmbda"]) for r in rows][1:] == [("with_filter", 1.0), ("sweep", 0.0), ("sweep", 2.0)]
+    for f in ("tradeoff.png", "safe_distance_map.png", "trajectories_Duke_agent_filter.png"):
+        assert (tmp_path / "ev" / f).stat().st_size > 1000, f
+
+
+def _compose(*overrides: str):
+    from hydra import compose, initialize_config_dir
+
+    import psp.evaluation.config  # noqa: F401  (schema + resolver)
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("evaluate", overrides=list(overrides))
+
+
+def test_bad_input_in_process(tmp_path):
+    from psp.evaluation.app import run_from_config
+
+    with pytest.raises(ValueError, match="is not a psp run folder"):
+        run_from_config(_compose(f"run={tmp_path}"), tmp_path / "out")
+    with pytest.raises(ValueError, match="nothing to evaluate"):
+        run_from_config(_compose(), tmp_path / "out")
+    with pytest.raises(ValueError, match="only one of run, checkpoint, policy, gather"):
+        run_from_config(_compose(f"run={tmp_path}", "policy=random"), tmp_path / "out")
+    with pytest.raises(ValueError, match="needs the human"):
+        run_from_config(_compose("policy=random", *TINY), tmp_path / "out")
+    with pytest.raises(ValueError, match="unknown scripted policy"):
+        run_from_config(_compose("policy=oracle", "human=Duke", *TINY), tmp_path / "out")
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException):
+        _compose("episdes=3")  # a misspelt key fails at start
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_multirun_through_submitit_local_then_gather(tmp_path):
+    """The cluster path (hydra-submitit-launcher: pickled jobs, submitit folder, one process per job)
+    with submitit's local executor, then one gather over the sweep folder."""
+    sweep = tmp_path / "sweep"
+    out = _run("psp.evaluate", ["-m", "policy=random", "human=Duke", "env.horizon=5", *TINY, "seed=0,1",
+                                "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    jobs = sorted(p.parent.name for p in sweep.rglob("results.csv"))
+    assert len(jobs) == 2 and any("seed=1" in j for j in jobs), jobs
+    assert list(sweep.glob(".submitit/*")), "no submitit job folder"
+    g = _run("psp.evaluate", [f"gather={sweep}", f"hydra.run.dir={tmp_path / 'g'}"])
+    assert g.returncode == 0, g.stderr[-3000:]
+    rows = read_csv(tmp_path / "g" / "table2.csv")
+    assert sorted(r["seed"] for r in rows) == [0, 1]
+
+
+@pytest.mark.slow
+def test_smoke_training_multirun_through_submitit_local(tmp_path):
+    """Two smoke trainings (seeds 0, 1) as submitit local jobs, then gather evaluates both run folders."""
+    if not (ROOT / "conf" / "env" / "cpu.yaml").is_file():
+        pytest.skip("conf/env/cpu.yaml (the simulator's CPU preset) is missing: python -m psp.train cannot compose")
+    sweep = tmp_path / "sweep"
+    out = _run("psp.train", ["-m", "+experiment=smoke", "seed=0,1", "logger.mode=disabled",
+                             "logger.progress_bar=false", "hydra/launcher=submitit_local",
+                             f"hydra.sweep.dir={sweep}"], timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    runs_found = sorted(p.parent.parent.name for p in sweep.rglob("last.pt"))
+    assert runs_found == ["smoke__Duke__0", "smoke__Duke__1"], runs_found
+    g = _run("psp.evaluate", [f"gather={sweep}", "episodes=4", f"hydra.run.dir={tmp_path / 'g'}"], timeout=600)
+    assert g.returncode == 0, g.stderr[-3000:]
+    rows = read_csv(tmp_path / "g" / "table2.csv")
+    assert {r["source"] for r in rows} == {"smoke__Duke__0", "smoke__Duke__1"}
