@@ -67,7 +67,7 @@ class SimConfig:
     start_tilt_deg: tuple[float, float] = (0.0, 20.0)  # angle between e_x and straight anterior (+y)
     # --- implementation ---
     max_scale: float = 1.1  # largest per-axis anatomy scale a reset may use (sizes the slice window)
-    chunk: int = 32  # drills per chunk of the cylinder kernel (cache size; no effect on results)
+    chunk: int = 8  # drills per chunk of the cylinder kernel: 8 fits a CPU core's cache, use ~512 on a GPU (no effect on results)
     compile: bool = False  # torch.compile the cylinder kernel (faster after a one-off compile)
 
     def __post_init__(self) -> None:

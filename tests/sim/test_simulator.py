@@ -204,3 +204,15 @@ def test_bad_config_is_refused(inst):
         Simulator(inst, horizont=3)
     with pytest.raises(ValueError, match="at least one"):
         Simulator([])
+
+
+@pytest.mark.slow
+def test_compiled_kernels_match_eager(inst):
+    """SimConfig.compile = True (torch.compile of the kernels) gives the eager results."""
+    outs = []
+    for comp in (False, True):
+        sim = Simulator(inst, SimConfig(observation=False, compile=comp))
+        state, outs_c = rollout(sim, 5, n=4, steps=3)
+        outs.append(outs_c[-1])
+    for k in ("penetration_mm", "damage_mm", "safe_distance", "cost", "reward"):
+        assert torch.allclose(outs[0][k], outs[1][k], atol=1e-4), k
