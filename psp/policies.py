@@ -31,10 +31,11 @@ by these rules, highest priority first (s = the motion scale row of the tip's re
 Angles: with d_B = R^T d (the GS direction in the drill frame B), the axis is off by
 atan2(d_B.y, d_B.x) toward e_y, which +gamma reduces (R Rz(g) e1 = cos g e_x + sin g e_y), and
 by atan2(d_B.z, d_B.x) toward e_z, which -beta reduces (R Ry(b) e1 = cos b e_x - sin b e_z).
-Lateral: w = v - (v.d) d with v = q - gs_entry, where q is the point of the drill axis nearest
-the GS midpoint (entry + exit) / 2; the wanted move is -w, expressed in B. Aligning the axis at
-the middle of the bone path (rather than at the tip) halves the offset a residual angle error
-leaves at the two ends of that path.
+Lateral: w = v - (v.d) d with v = q - gs_entry, where q = tip + lam e_x is the drill axis' point
+nearest the GS midpoint (entry + exit) / 2, but at most ``lookahead_mm`` ahead of the tip; the
+wanted move is -w, expressed in B. Aligning the axis at the middle of the bone path (rather than
+at the tip) halves the offset a residual angle error leaves at the two ends of that path; the
+cap keeps the lever of a rotation short while the tip is still far from the bone.
 """
 
 from __future__ import annotations
@@ -104,12 +105,17 @@ class GSFollowerPolicy(TensorDictModuleBase):
             the GS entry, wait ("no move") instead of stepping forward while the lateral error
             exceeds ``fine_deadband`` of the side step: the motion noise dithers it below that
             (a side step would overshoot), so the drill enters bone closer to the GS line.
+        lookahead_mm: the lateral error is measured on the drill axis at most this far ahead of
+            the tip (see the module docstring).
+        angle_tol: rad; an axis error below this is left alone even where a rotation step is
+            finer (soft tissue's gamma step, 0.004 rad, is hardly above its per-step noise):
+            0.004 rad moves the drill by 0.1 mm over +/- 27 mm of bone path.
     """
 
     def __init__(self, motion_scale: Sequence[Sequence[float]] = MOTION_SCALE, deadband: float = 0.5,
                  depth_margin: float = 0.5, safe_margin_mm: float = 1.0, backoff_safe_mm: float = 0.5,
                  backoff_lateral_mm: float = 2.0, backoff_angle: float = 0.05, approach_mm: float = 6.0,
-                 fine_deadband: float = 0.35):
+                 fine_deadband: float = 0.35, angle_tol: float = 0.004, lookahead_mm: float = 20.0):
         super().__init__()
         table = torch.as_tensor([list(r) for r in motion_scale], dtype=torch.float32)
         if table.shape != (4, 5):
@@ -123,6 +129,8 @@ class GSFollowerPolicy(TensorDictModuleBase):
         self.backoff_angle = float(backoff_angle)
         self.approach_mm = float(approach_mm)
         self.fine_deadband = float(fine_deadband)
+        self.angle_tol = float(angle_tol)
+        self.lookahead_mm = float(lookahead_mm)
         self.in_keys = list(GS_FOLLOWER_IN_KEYS)
         self.out_keys = ["action"]
 
@@ -149,12 +157,15 @@ class GSFollowerPolicy(TensorDictModuleBase):
         d_b = (rt @ d[..., None])[..., 0]
         err_gamma = torch.atan2(d_b[:, 1], d_b[:, 0])  # rad, +gamma reduces it when > 0
         err_beta = -torch.atan2(d_b[:, 2], d_b[:, 0])  # rad of +beta wanted
-        # axis offset: w = offset from the GS line of the drill axis' point q nearest the middle M
-        # of the GS (half-way through the bone), so that the residual angle error spreads over
-        # +/- half the bone path instead of growing from the tip; the wanted move is -w, in B
+        # axis offset: w = offset from the GS line of the axis point q = tip + lam e_x, lam = the
+        # distance to the GS midpoint M (half-way through the bone) capped at lookahead_mm: near
+        # the bone a residual angle error spreads over +/- half the bone path instead of growing
+        # from the tip; far away the short lever keeps a rotation from throwing q far off the
+        # line (every rotation about the tip would cost side steps). Wanted move: -w, in B.
         e_x = rot[..., 0]
         mid = 0.5 * (entry + exit_)
-        q = tip + ((mid - tip) * e_x).sum(-1, keepdim=True) * e_x
+        lam = ((mid - tip) * e_x).sum(-1, keepdim=True).clamp(max=self.lookahead_mm)
+        q = tip + lam * e_x
         v = q - entry
         w = v - (v * d).sum(-1, keepdim=True) * d
         move_b = (rt @ (-w)[..., None])[..., 0]
@@ -165,6 +176,9 @@ class GSFollowerPolicy(TensorDictModuleBase):
             return torch.where(step > 0, err.abs() / step.clamp_min(1e-12), torch.zeros_like(err))
 
         r_beta, r_gamma = rel(err_beta, scale[:, 3]), rel(err_gamma, scale[:, 4])
+        # errors under angle_tol count as none
+        r_beta = torch.where(err_beta.abs() > self.angle_tol, r_beta, torch.zeros_like(r_beta))
+        r_gamma = torch.where(err_gamma.abs() > self.angle_tol, r_gamma, torch.zeros_like(r_gamma))
         r_y, r_z = rel(move_b[:, 1], scale[:, 1]), rel(move_b[:, 2], scale[:, 2])
         rot_act = torch.where(r_beta >= r_gamma,
                               torch.where(err_beta > 0, _PLUS_BETA, _MINUS_BETA),
