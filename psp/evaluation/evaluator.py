@@ -365,6 +365,8 @@ def write_results(result: EvaluationResult, out_dir: str | Path, title: str = "E
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    git = runs.capture_git(out)  # git.txt + git.diff: the code that produced these numbers
+    result.notes.append(f"code: commit {git['commit'][:12]} (git.txt, git.diff in this folder)")
     paths = {
         "episodes": atomic.write_text(out / "episodes.csv", to_csv(result.episodes, EPISODE_COLUMNS)),
         "results": atomic.write_text(out / "results.csv", to_csv(result.summary, SUMMARY_COLUMNS)),
