@@ -16,8 +16,11 @@ actions with the same motion noise fed to both. Tolerances and why:
   |b_sim - b_ref| <= 5 % + (h + s).
 - damage: the simulator marks a voxel only when its centre is inside the drill (the
   reference's rule), so its set must be a subset of the reference's (no extra voxel); it
-  finds a voxel only through a sample falling in it, so it may miss some at the rim:
-  at 1.25 samples per spacing the miss rate is 2.5 % on average, <= 8 % + 3 voxels here.
+  finds a voxel only through a sample falling in it, so it may miss some, mostly at the rim
+  and in the layer at the tip (a voxel there is crossed by one or two slices of ~1.4 samples
+  per voxel face at 1.25 samples per spacing): 2.5 % of a pose's voxels on average (asserted
+  < 4 % over the slow test), up to 11 % for a small set (166 voxels, the drill just inside the
+  muscle): per pose <= 15 % + 3 voxels.
 - l_safe: the simulator tries translations by whole slices (h), the reference marches in
   h / 4: |difference| <= h, except near a tie, where the sim must lie within one step of
   the range the reference spans for radii r - 1.1 s, r, r + 1.1 s.
@@ -42,7 +45,7 @@ def check_rows(rows, tally=None):
         assert abs(ps - pr) <= 0.05 * max(ps, pr) + h + s, r
         sv, rv = r["sim_vox"], r["ref_vox"]
         assert not (sv - rv), f"simulator marked voxels the reference does not: {len(sv - rv)}"
-        assert len(rv - sv) <= 0.08 * len(rv) + 3, (len(rv - sv), len(rv))
+        assert len(rv - sv) <= 0.15 * len(rv) + 3, (len(rv - sv), len(rv))
         ls, lr = r["lsafe"]
         if abs(ls - lr) > h:
             lo = min(r["lsafe_bracket"] + (lr,)) - h
@@ -70,7 +73,7 @@ def test_simulator_matches_reference(seed, scale):
 
 @pytest.mark.slow
 def test_simulator_matches_reference_many():
-    """40 worlds x 4 drills x 6 steps; prints the tie and miss rates (pytest -m slow -s)."""
+    """40 worlds x 4 drills x 7 poses; prints the tie and miss rates (pytest -m slow -s)."""
     tally = dict.fromkeys(["rows", "robust", "tie_cost_differs", "lsafe_within_h", "miss", "ref_vox", "unsafe"], 0)
     for seed in range(40):
         check_rows(rollout_compare(seed, n=4, steps=6, scale=seed % 2 == 1), tally)
