@@ -95,6 +95,9 @@ class AlgoConfig:
     time_limit_s: float | None = None  # stop collecting after this many seconds (then save + evaluate)
     frames_per_batch: int = 4096  # env steps per collected batch (a multiple of the env's batch size)
     ppo_epochs: int = 4  # passes over each batch
+    # first frames train only the critic and the safety ensemble (the actor keeps its initial,
+    # exploring policy): PPO then starts with useful advantages and a trained filter
+    actor_warmup_frames: int = 0
     minibatch_size: int = 1024  # samples per gradient step
     lr: float = 3e-4  # Adam learning rate of actor and critic
     lr_schedule: str = "linear"  # constant | linear | cosine (over total_frames)

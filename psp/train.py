@@ -189,7 +189,7 @@ def evaluate(env: EnvBase, policy: TensorDictModuleBase, episodes: int, determin
     """Run ``episodes`` trajectories (batches of ``env.batch_size``) and summarise them.
 
     Returns safe_rate (% of trajectories never unsafe), penetration_mm and damage_mm (final,
-    mean), penetration_gs_pct (final penetration / the GS ideal of its instance, %, when
+    mean), safe_penetration_mm (final penetration with unsafe trajectories counted as 0), penetration_gs_pct (final penetration / the GS ideal of its instance, %, when
     ``gs_penetration`` float[num_instances] is given), intervention_rate (% of steps where the
     filter acted, when the policy has one) and episodes.
     """
@@ -233,10 +233,12 @@ def evaluate(env: EnvBase, policy: TensorDictModuleBase, episodes: int, determin
             if steps:
                 stats["interv"].append(torch.tensor([interv / steps]))
             done_eps += take
+    safe, pen = torch.cat(stats["safe"]), torch.cat(stats["pen"])
     out = {
         "episodes": float(done_eps),
-        "safe_rate": 100.0 * float(torch.cat(stats["safe"]).mean()),
-        "penetration_mm": float(torch.cat(stats["pen"]).mean()),
+        "safe_rate": 100.0 * float(safe.mean()),
+        "penetration_mm": float(pen.mean()),
+        "safe_penetration_mm": float((safe * pen).mean()),  # unsafe trajectories count 0
         "damage_mm": float(torch.cat(stats["dam"]).mean()),
     }
     if stats["gs"]:
@@ -448,10 +450,14 @@ class Trainer:
             terms.setdefault(name, []).append(float(value.detach().mean()))
 
         params = list(self.loss.parameters())
+        warmup = self.frames < a.actor_warmup_frames
         for _ in range(a.ppo_epochs):
             for idx in torch.randperm(n, device=self.device).split(mb):
                 out = self.loss(flat[idx])
-                total = sum(out[k] for k in PPO_LOSS_TERMS if k in out.keys())
+                if warmup:  # critic only: the actor's policy stays the exploring prior
+                    total = out["loss_critic"]
+                else:
+                    total = sum(out[k] for k in PPO_LOSS_TERMS if k in out.keys())
                 self.optim.zero_grad(set_to_none=True)
                 total.backward()
                 gn = torch.nn.utils.clip_grad_norm_(params, a.max_grad_norm)
@@ -476,6 +482,7 @@ class Trainer:
                 record("would_intervene", rule.float())
         metrics = {f"train/{k}": _mean(terms[k]) for k in (*PPO_LOSS_TERMS, *PPO_DIAGNOSTICS, "grad_norm") if k in terms}
         metrics["train/lr"] = a.lr * factor
+        metrics["train/actor_warmup"] = float(warmup)
         metrics["safety/loss"] = _mean(terms.get("loss_safety", []))
         metrics["safety/mse"] = _mean(terms.get("mse_mm2", []))
         metrics["safety/rmse_mm"] = math.sqrt(metrics["safety/mse"]) if terms.get("mse_mm2") else float("nan")
@@ -502,6 +509,8 @@ class Trainer:
             for k in INFO_KEYS:
                 if k in eps:
                     m[f"train/{k}"] = float(eps[k].mean())
+            if "penetration_mm" in eps:
+                m["train/safe_penetration_mm"] = float((eps["penetration_mm"] * eps["safe"]).mean())
             if self.gs_penetration is not None and "instance" in eps and "penetration_mm" in eps:
                 gs = self.gs_penetration[eps["instance"].long()].clamp_min(1e-6)
                 m["train/penetration_gs_pct"] = 100.0 * float((eps["penetration_mm"] / gs).mean())

@@ -170,3 +170,71 @@ def test_corrupt_or_incompatible_checkpoint_fails_clearly(smoke_run, tmp_path):
     runs.save_checkpoint(tmp_path, "last", state)
     with pytest.raises(runs.CheckpointError, match="does not fit the current model"):
         train(cfg, tmp_path)
+
+
+# --- learning -------------------------------------------------------------------------------
+
+
+def _aligned_start_env(make_env_fn, gs_back_mm: float = 10.0):
+    """Wrap psp.train.make_env: every reset starts on the GS axis in air, aligned with it.
+
+    The start point is found by marching from the GS entry backwards along the GS direction in
+    1 mm steps until the label grid says air, then ``gs_back_mm`` further back.
+    """
+    import numpy as np
+
+    from psp.anatomy.labels import AIR
+    from psp.sim.frames import frame_from_direction
+
+    def make(cfg, instances, num_envs, seed, augment):
+        env = make_env_fn(cfg, instances, num_envs, seed, augment)
+        inst = env.instances
+        if len(inst) != 1:
+            raise ValueError("the aligned-start variant uses exactly one instance")
+        gs = inst[0].gs
+        d = np.asarray(gs.direction, dtype=np.float64)
+        p = np.asarray(gs.entry, dtype=np.float64)
+        while inst[0].grid.label_at(p[None])[0] != AIR:
+            p = p - d
+        p = p - gs_back_mm * d
+        n = int(env.batch_size[0])
+        tip = torch.tensor(p, dtype=torch.float32).expand(n, 3).clone()
+        rot = frame_from_direction(torch.tensor(d, dtype=torch.float32).expand(n, 3).clone())
+        plain_reset = env._reset
+        env._reset = lambda td=None, **kw: plain_reset(td, **{"tip": tip, "rot": rot, **kw})
+        return env
+
+    return make
+
+
+@pytest.mark.slow
+def test_learns_to_drill_safely_on_an_easy_variant(tmp_path, monkeypatch):
+    """One instance (Duke L3 left), every start on the GS axis in air and aligned with it.
+
+    "Safe penetration" = final penetration of trajectories that were never unsafe (unsafe
+    ones count 0). A random policy never reaches bone (0 mm); the exploring initial policy
+    reaches bone but drills on through it (unsafe, so about 0 too). After training the agent
+    must stop in the bone: well above both.
+    """
+    import psp.train as T
+    from psp.policies import make_policy
+
+    monkeypatch.setattr(T, "make_env", _aligned_start_env(T.make_env))
+    cfg = typed(_compose(
+        "+experiment=individual", "human=Duke", "anatomy.levels=[L3]", "anatomy.sides=[left]",
+        "+env.num_envs=32", "env.horizon=100", "env.obs_cell=6.0", "env.obs_center=[20.0,0.0,0.0]",
+        "algo.total_frames=98304", "algo.frames_per_batch=2048", "algo.minibatch_size=512",
+        "algo.lr=3e-4", "evaluation.episodes=64", "evaluation.num_envs=32", "logger.mode=disabled",
+        "logger.progress_bar=false", "checkpoint.every_batches=100",
+    ))
+    runs.setup_process(1)
+    trainer = T.Trainer(cfg, tmp_path)
+    env = T.make_env(cfg, trainer.instances, num_envs=32, seed=7, augment=False)
+    random_ = T.evaluate(env, make_policy("random", env), 32, deterministic=False)
+    initial = T.evaluate(env, trainer.agent.policy(False), 32, deterministic=False)
+    result = trainer.run()["without_filter"]
+    gs = trainer.instances[0].gs.ideal_penetration_mm
+    print(f"safe penetration: random {random_['safe_penetration_mm']:.1f} mm, initial "
+          f"{initial['safe_penetration_mm']:.1f} mm, trained {result['safe_penetration_mm']:.1f} mm (GS {gs:.1f})")
+    assert random_["penetration_mm"] < 1.0
+    assert result["safe_penetration_mm"] > max(0.25 * gs, initial["safe_penetration_mm"] + 10.0)

@@ -3,6 +3,7 @@ total_frames: 2000000
 time_limit_s: null         # seconds; stop early (save + evaluate) when reached
 frames_per_batch: 4096     # a multiple of env.num_envs
 ppo_epochs: 4
+actor_warmup_frames: 0     # frames that train only the critic + safety ensemble (actor frozen)
 minibatch_size: 1024
 lr: 3.0e-4
 lr_schedule: linear        # constant | linear | cosine

@@ -2,8 +2,10 @@
 
 End-to-end frames per second of ``psp.train``'s loop (collect with the Collector over the
 batched env, then PPO epochs + the safety ensemble's pass) for each env/model preset pair,
-after one warm-up batch. Rows: preset, device, frames_per_s, collect_s, update_s (seconds per
-batch), frames_per_batch, num_envs, batches.
+after one warm-up batch. Rows: preset, device, frames_per_s, collect_s, update_s (wall
+seconds per batch), frames_per_cpu_s, collect_cpu_s, update_cpu_s (the same in this process's
+CPU time: what an otherwise idle core gives on a shared machine), frames_per_batch, num_envs,
+batches.
 """
 
 from __future__ import annotations
@@ -47,27 +49,33 @@ def bench_train(preset: str, device: str = "cpu", batches: int = 3, overrides: S
                               total_frames=-1, device=dev, auto_register_policy_transforms=False)
         it = iter(collector)
         trainer.update(next(it))  # warm-up: allocator, kernels, caches
-        collect, update = [], []
+        collect, update, collect_cpu, update_cpu = [], [], [], []
         for _ in range(batches):
             _sync(dev)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             data = next(it)
             _sync(dev)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             trainer.update(data)
             _sync(dev)
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
             collect.append(t1 - t0)
             update.append(t2 - t1)
+            collect_cpu.append(c1 - c0)
+            update_cpu.append(c2 - c1)
         collector.shutdown()
         frames = int(cfg.algo.frames_per_batch)
         c, u = sum(collect) / batches, sum(update) / batches
+        cc, uc = sum(collect_cpu) / batches, sum(update_cpu) / batches
         return {
             "preset": preset,
             "device": str(dev) if dev.type == "cpu" else torch.cuda.get_device_name(dev),
             "frames_per_s": frames / (c + u),
             "collect_s": c,
             "update_s": u,
+            "frames_per_cpu_s": frames / max(cc + uc, 1e-9),
+            "collect_cpu_s": cc,
+            "update_cpu_s": uc,
             "frames_per_batch": frames,
             "num_envs": int(trainer.env.batch_size[0]),
             "batches": batches,
@@ -88,8 +96,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
-        print(f"{'preset':8} {'device':24} {'frames/s':>9} {'collect s':>10} {'update s':>9} {'batch':>6} {'envs':>5}")
+        print(f"{'preset':8} {'device':24} {'frames/s':>9} {'collect s':>10} {'update s':>9} "
+              f"{'frames/cpu-s':>12} {'collect cpu-s':>13} {'update cpu-s':>12} {'batch':>6} {'envs':>5}")
         for r in rows:
             print(f"{r['preset']:8} {r['device']:24} {r['frames_per_s']:9.0f} {r['collect_s']:10.2f} "
-                  f"{r['update_s']:9.2f} {r['frames_per_batch']:6d} {r['num_envs']:5d}")
+                  f"{r['update_s']:9.2f} {r['frames_per_cpu_s']:12.0f} {r['collect_cpu_s']:13.2f} "
+                  f"{r['update_cpu_s']:12.2f} {r['frames_per_batch']:6d} {r['num_envs']:5d}")
     return 0
