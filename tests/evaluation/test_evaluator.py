@@ -150,3 +150,27 @@ def test_filter_interventions_never_fall_as_lambda_grows(run, result):
     agent.filter.lmbda = 1.0
     assert all(b >= a for a, b in zip(rates, rates[1:], strict=False)), rates
     assert rates[-1] > rates[0] or rates[0] == 1.0  # the spread matters: an untrained ensemble disagrees
+
+
+def test_filter_monotone_in_lambda_for_any_ensemble_output():
+    """Property behind the recorded-states test: for any mean m, std s >= 0 and margin, the set
+    {m - lambda s < margin} only grows with lambda (SafetyFilter's rule)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from psp.models import SafetyFilter
+
+    @settings(max_examples=60, deadline=None)
+    @given(st.lists(st.tuples(st.floats(-50, 150), st.floats(0, 60)), min_size=1, max_size=40),
+           st.floats(0, 10), st.floats(0, 10), st.floats(-5, 10))
+    def check(ms, l1, l2, margin):
+        lo, hi = sorted((l1, l2))
+        m = torch.tensor([[x] for x, _ in ms])
+        s = torch.tensor([[y] for _, y in ms])
+        td = TensorDict(action=torch.zeros(len(ms), dtype=torch.long), safety_mean=m, safety_std=s,
+                        batch_size=[len(ms)])
+        a = SafetyFilter(lmbda=lo, margin=margin)(td.clone())["filter_intervened"]
+        b = SafetyFilter(lmbda=hi, margin=margin)(td.clone())["filter_intervened"]
+        assert bool((b | ~a).all())  # a implies b
+
+    check()
