@@ -8,7 +8,7 @@
     python -m psp.evaluate gather=multirun/table2                                   # combined Table 2
 
 Wiring only: conf/evaluate.yaml (schema psp.evaluation.config) -> psp.evaluation.app. Output
-folder: Hydra's run dir (default <run>/evaluation/<timestamp>, evaluations/<policy>__<human>/...,
+folder: Hydra's run dir (default <run>/evaluation/<timestamp>, outputs/evaluate/<policy>__<human>/...,
 <gather>/table2/...), override with hydra.run.dir=... . Files: results.csv, results.md,
 episodes.csv, trajectories.npz, PNG figures (docs/evaluation.md).
 """

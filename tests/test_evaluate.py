@@ -27,7 +27,7 @@ def _run(module: str, args: list[str], timeout: float = 240.0) -> subprocess.Com
 def test_default_output_folders():
     assert _eval_dir("runs/r1", None, None, None, None) == "runs/r1/evaluation"
     assert _eval_dir(None, "runs/r1/checkpoints/best.pt", None, None, None) == "runs/r1/evaluation"
-    assert _eval_dir(None, None, "gs_follower", ["Duke", "Ella"], None) == "evaluations/gs_follower__Duke+Ella"
+    assert _eval_dir(None, None, "gs_follower", ["Duke", "Ella"], None) == "outputs/evaluate/gs_follower__Duke+Ella"
     assert _eval_dir(None, None, None, None, "multirun/t2") == "multirun/t2/table2"
 
 

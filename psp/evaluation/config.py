@@ -65,7 +65,7 @@ class EvaluateConfig:
 def _eval_dir(run: str | None, checkpoint: str | None, policy: str | None, human: Any,
               gather: str | None) -> str:
     """Base folder of an evaluation's output (Hydra's run dir adds a timestamp):
-    <run>/evaluation, <run of the checkpoint>/evaluation, evaluations/<policy>__<human>,
+    <run>/evaluation, <run of the checkpoint>/evaluation, outputs/evaluate/<policy>__<human>,
     <gather>/table2."""
     if gather:
         return str(Path(gather) / "table2")
@@ -75,9 +75,9 @@ def _eval_dir(run: str | None, checkpoint: str | None, policy: str | None, human
         p = Path(checkpoint)
         if p.parent.name == "checkpoints":
             return str(p.parent.parent / "evaluation")
-        return str(Path("evaluations") / p.stem)
+        return str(Path("outputs") / "evaluate" / p.stem)
     who = "+".join(human) if isinstance(human, (list, tuple)) or OmegaConf.is_list(human) else str(human)
-    return str(Path("evaluations") / f"{policy or 'none'}__{who}")
+    return str(Path("outputs") / "evaluate" / f"{policy or 'none'}__{who}")
 
 
 def register_configs() -> None:

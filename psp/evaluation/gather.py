@@ -7,7 +7,7 @@ Under the folder (searched recursively):
   Hydra multiruns of both protocols): their newest ``evaluation/*/results.csv`` is used; a run
   folder without one is evaluated first (``evaluate_missing``, SPEC section 10 defaults) into
   ``<run>/evaluation/<timestamp>/``.
-- any other ``results.csv`` (scripted references ``evaluations/gs_follower__Duke/...``, the
+- any other ``results.csv`` (scripted references ``outputs/evaluate/gs_follower__Duke/...``, the
   jobs of a ``-m safety.lmbda=...`` multirun).
 
 Rows are de-duplicated by (source, policy, human, filter, lambda, role, seed), the newest file
