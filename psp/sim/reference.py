@@ -162,13 +162,16 @@ class ReferenceSim:
         return np.sum(self._disk_w * ((lab == CORTICAL) | (lab == CANCELLOUS)), axis=-1)
 
     # ------------------------------------------------------------ measures
-    def unsafe_after(self, d: RefDrill, deltas: np.ndarray, radius_delta: float = 0.0) -> np.ndarray:
+    def unsafe_after(self, d: RefDrill, deltas: np.ndarray, radius_delta: float = 0.0,
+                     tip_radius_delta: float | None = None) -> np.ndarray:
         """bool[len(deltas)]: SPEC 5 verdict with the tip moved forward by each delta (mm, < 0 = back) along e_x.
 
         A translation by delta turns the voxel centre at t (behind the current tip) into one at
         t + delta behind the new tip; so one set of centres with t in [-max delta, L] answers
         every delta: no-go inside (0 <= t + delta <= L), or bone inside with t + delta > 0
         while the tip disk at p + delta e_x has bone fraction <= tip_exit_fraction.
+        ``radius_delta`` grows the cylinder tested on voxel centres, ``tip_radius_delta`` (default
+        the same) the tip disk: the property tests probe near-ties with both.
         """
         deltas = np.asarray(deltas, np.float64)
         L = self.config.drill_length
@@ -180,18 +183,19 @@ class ReferenceSim:
         bone = (lab == CORTICAL) | (lab == CANCELLOUS)
         shaft = np.any(inside & (tt > 0) & bone[None, :], axis=1)
         tips = d.tip[None, :] + deltas[:, None] * d.rot[:, 0][None, :]
-        out = self.tip_bone_fraction(d, tips, radius_delta) <= self.config.tip_exit_fraction
+        tr = radius_delta if tip_radius_delta is None else tip_radius_delta
+        out = self.tip_bone_fraction(d, tips, tr) <= self.config.tip_exit_fraction
         return nogo | (shaft & out)
 
     def is_safe(self, d: RefDrill, radius_delta: float = 0.0) -> bool:
         """SPEC 5 at the current pose: no no-go centre inside, no breakthrough."""
         return not bool(self.unsafe_after(d, np.zeros(1), radius_delta)[0])
 
-    def safe_distance(self, d: RefDrill, radius_delta: float = 0.0) -> float:
+    def safe_distance(self, d: RefDrill, radius_delta: float = 0.0, tip_radius_delta: float | None = None) -> float:
         """March the tip forward along e_x in ``march_step`` steps until unsafe; clipped to [0, l_max]."""
         l_max = self.config.l_max
         deltas = np.minimum(np.arange(int(math.ceil(l_max / self.march_step)) + 1) * self.march_step, l_max)
-        unsafe = self.unsafe_after(d, deltas, radius_delta)
+        unsafe = self.unsafe_after(d, deltas, radius_delta, tip_radius_delta)
         return float(deltas[np.argmax(unsafe)]) if unsafe.any() else l_max
 
     def _area(self, d: RefDrill) -> float:

@@ -63,11 +63,17 @@ def random_poses(rng: np.random.Generator, n: int, layers, nogo_x: float | None,
     return torch.tensor(tip, dtype=torch.float32), frame_from_direction(torch.tensor(e, dtype=torch.float32))
 
 
+# (cylinder radius change, tip-disk radius change) in units of delta: the sample rule reaches up to
+# a voxel beyond the wall for "any sample in ..." tests while the tip-disk fraction is sampled on
+# the exact disk by both, so near-ties are probed with the two radii moved together and apart
+PERTURB = ((-1, -1), (1, 1), (-1, 0), (1, 0), (0, -1), (0, 1))
+
+
 def robust_verdict(ref: ReferenceSim, d, delta: float) -> bool | None:
-    """The reference's unsafe flag if it does not change when the radius and the tip move by +-delta; else None."""
-    flags = set()
-    for dr in (-delta, 0.0, delta):
-        flags.update(ref.unsafe_after(d, np.array([-delta, 0.0, delta]), radius_delta=dr).tolist())
+    """The reference's unsafe flag if it does not change when the radii and the tip move by +-delta; else None."""
+    flags = set(ref.unsafe_after(d, np.array([-delta, 0.0, delta])).tolist())
+    for a, b in PERTURB:
+        flags.update(ref.unsafe_after(d, np.array([-delta, 0.0, delta]), a * delta, b * delta).tolist())
     return flags.pop() if len(flags) == 1 else None
 
 
@@ -125,9 +131,9 @@ def rollout_compare(seed: int, n: int = 3, steps: int = 3, noise: bool = True, t
                 "h": sim.h, "spacing": sim.spacing,
             }
             if abs(row["lsafe"][0] - row["lsafe"][1]) > sim.h:
-                # near a tie: the reference with the radius one voxel larger and smaller
-                row["lsafe_bracket"] = (ref.safe_distance(d, radius_delta=sim.spacing * 1.1),
-                                        ref.safe_distance(d, radius_delta=-sim.spacing * 1.1))
+                # near a tie: the reference with the radii moved by one voxel
+                dl = sim.spacing * 1.1
+                row["lsafe_bracket"] = tuple(ref.safe_distance(d, a * dl, b * dl) for a, b in PERTURB)
             if obs:
                 row["obs_diff"] = int((out["observation"][i].numpy() != ref.observe(d)).sum())
             if t > 0:

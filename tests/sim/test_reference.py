@@ -6,8 +6,9 @@ grazing the no-go, near the far cortex; tilts up to 30 degrees), optional anatom
 actions with the same motion noise fed to both. Tolerances and why:
 
 - pose: both apply the same formulas; float32 vs float64 over a few steps: < 1e-3 mm.
-- safe / cost: equal wherever the reference's verdict is the same for the radius and the tip
-  moved by +-1.1 voxel ("robust"); elsewhere the sample rule (a sample in the voxel) and the
+- safe / cost: equal wherever the reference's verdict is the same for the tip moved by +-1.1
+  voxel and the cylinder's and the tip disk's radii moved by +-1.1 voxel, together and apart
+  ("robust"); elsewhere the sample rule (a sample in the voxel) and the
   reference's centre rule (the voxel centre in the cylinder) may legitimately differ, and
   the slow test reports how often.
 - penetration: both estimate |V_drill ∩ cancellous| / area; the sim's slices quantise each
@@ -23,7 +24,7 @@ actions with the same motion noise fed to both. Tolerances and why:
   muscle): per pose <= 15 % + 3 voxels.
 - l_safe: the simulator tries translations by whole slices (h), the reference marches in
   h / 4: |difference| <= h, except near a tie, where the sim must lie within one step of
-  the range the reference spans for radii r - 1.1 s, r, r + 1.1 s.
+  the range the reference spans with the radii moved as for the cost.
 - observation: identical grids (the reference bins the same noisy points in float64).
 """
 
