@@ -1,12 +1,19 @@
 # Two entry points; each sets up .venv the first time (scripts/setup).
 PY := .venv/bin/python
 
-.PHONY: setup run test test-all lint bench
+.PHONY: setup run report test test-all lint bench
 
 setup:
 	@./scripts/setup
 
-run: setup  ## the main job on the built-in synthetic humans
+# The main job: PPO + safety ensemble on Duke (individual protocol, CPU preset), stopped
+# after RUN_SECONDS of collection, then checkpointed and evaluated without/with the filter.
+# The run folder (printed at the end) is runs/individual__Duke__0__<time>/.
+RUN_SECONDS ?= 300
+run: setup  ## a short default training run on the built-in synthetic humans
+	$(PY) -m psp.train +experiment=individual human=Duke algo.time_limit_s=$(RUN_SECONDS) evaluation.episodes=50
+
+report: setup  ## the anatomy calibration report (PW, GS, ideal penetration/damage vs the paper)
 	$(PY) -m psp.anatomy report
 
 test: setup  ## the default (fast) test suite; what CI runs
