@@ -175,33 +175,40 @@ def test_corrupt_or_incompatible_checkpoint_fails_clearly(smoke_run, tmp_path):
 # --- learning -------------------------------------------------------------------------------
 
 
-def _aligned_start_env(make_env_fn, gs_back_mm: float = 10.0):
-    """Wrap psp.train.make_env: every reset starts on the GS axis in air, aligned with it.
+def _aligned_start_env(make_env_fn, gs_back_mm: float = 10.0, base_seed: int = 0):
+    """Wrap psp.train.make_env: every reset starts on a GS axis in air, aligned with it.
 
-    The start point is found by marching from the GS entry backwards along the GS direction in
-    1 mm steps until the label grid says air, then ``gs_back_mm`` further back.
+    Per instance the start point is found by marching from the GS entry backwards along the
+    GS direction in 1 mm steps until the label grid says air, then ``gs_back_mm`` further back.
+    Each reset draws the instances uniformly from its own generator and passes instance, tip
+    and rot to ``DrillEnv.reset`` (the simulator's documented start-pose override).
     """
     import numpy as np
 
     from psp.anatomy.labels import AIR
     from psp.sim.frames import frame_from_direction
 
-    def make(cfg, instances, num_envs, seed, augment):
-        env = make_env_fn(cfg, instances, num_envs, seed, augment)
-        inst = env.instances
-        if len(inst) != 1:
-            raise ValueError("the aligned-start variant uses exactly one instance")
-        gs = inst[0].gs
-        d = np.asarray(gs.direction, dtype=np.float64)
-        p = np.asarray(gs.entry, dtype=np.float64)
-        while inst[0].grid.label_at(p[None])[0] != AIR:
-            p = p - d
-        p = p - gs_back_mm * d
+    def make(cfg, instances, num_envs=None, seed=0, augment=False):
+        env = make_env_fn(cfg, instances, num_envs=num_envs, seed=seed, augment=augment)
+        tips, dirs = [], []
+        for inst in env.instances:
+            d = np.asarray(inst.gs.direction, dtype=np.float64)
+            p = np.asarray(inst.gs.entry, dtype=np.float64)
+            while inst.grid.label_at(p[None])[0] != AIR:
+                p = p - d
+            tips.append(p - gs_back_mm * d)
+            dirs.append(d)
+        tip = torch.tensor(np.stack(tips), dtype=torch.float32)
+        rot = frame_from_direction(torch.tensor(np.stack(dirs), dtype=torch.float32))
         n = int(env.batch_size[0])
-        tip = torch.tensor(p, dtype=torch.float32).expand(n, 3).clone()
-        rot = frame_from_direction(torch.tensor(d, dtype=torch.float32).expand(n, 3).clone())
+        g = torch.Generator().manual_seed(base_seed + int(seed))
         plain_reset = env._reset
-        env._reset = lambda td=None, **kw: plain_reset(td, **{"tip": tip, "rot": rot, **kw})
+
+        def reset(td=None, **kw):
+            which = torch.randint(len(env.instances), (n,), generator=g)
+            return plain_reset(td, **{"instance": which, "tip": tip[which], "rot": rot[which], **kw})
+
+        env._reset = reset
         return env
 
     return make
