@@ -229,8 +229,6 @@ def test_artisynth_gold_standards_are_plausible(artisynth):
 
 @pytest.mark.data
 @pytest.mark.slow
-@pytest.mark.xfail(reason="ArtiSynth L5: the planner finds no isthmus (its side's coronal bone area does not "
-                          "narrow between the arch and the body); reported to the lead", strict=False)
 def test_artisynth_l5_gold_standard_is_plausible(artisynth):
     from psp.anatomy.planner import plan_instances
     from tests.anatomy.test_nifti import check_plausible_gs
