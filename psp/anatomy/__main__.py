@@ -17,6 +17,7 @@ import argparse
 import json
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -92,21 +93,20 @@ def _imported_anatomy(args: argparse.Namespace) -> list[VertebraAnatomy]:
 
 
 def plan(args: argparse.Namespace, anatomies: Sequence[VertebraAnatomy]) -> list[Instance]:
-    from psp.anatomy.library import instances_from_anatomy
+    from psp.anatomy.library import instances_from_anatomy, plan_imported
     from psp.anatomy.planner import GoldStandardPlanner
 
     planner = GoldStandardPlanner(cache_dir="" if args.no_cache else None)
     if not (args.nifti or args.mesh_dir):
         return instances_from_anatomy(anatomies, planner=planner)
-    out: list[Instance] = []  # imported anatomy: a vertebra the planner cannot use is reported, not fatal
-    for anat in anatomies:
+    # imported anatomy: a vertebra the planner cannot use is reported, not fatal
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         try:
-            out.extend(instances_from_anatomy([anat], planner=planner))
-        except ValueError as e:
-            print(f"warning: {anat.human} {anat.level} skipped: {e}", file=sys.stderr)
-    if not out:
-        raise ValueError("the planner found no gold standard in any imported vertebra (see the warnings above)")
-    return out
+            return plan_imported(anatomies, planner=planner)
+        finally:
+            for w in caught:
+                print(f"warning: {w.message}", file=sys.stderr)
 
 
 def cmd_report(args: argparse.Namespace) -> int:

@@ -93,3 +93,53 @@ def build_instances(humans: Sequence[str] | None = None, levels: Sequence[str] =
         planner = GoldStandardPlanner(cache_dir=None if cache else "")
     anatomies = procedural_anatomy(humans, levels, spacing=spacing, seed=seed, cache=cache)
     return instances_from_anatomy(anatomies, sides, planner)
+
+
+def plan_imported(anatomies: Iterable[VertebraAnatomy], sides: Sequence[str] = SIDES,
+                  planner: GoldStandardPlanner | None = None) -> list[Instance]:
+    """Like ``instances_from_anatomy`` for imported anatomy: a vertebra the planner cannot use
+    is skipped with a warning naming it, and the rest still load (ValueError if none is left)."""
+    import warnings
+
+    out: list[Instance] = []
+    for anat in anatomies:
+        try:
+            out.extend(instances_from_anatomy([anat], sides, planner))
+        except ValueError as e:
+            warnings.warn(f"{anat.human} {anat.level} skipped: {e}", stacklevel=2)
+    if not out:
+        raise ValueError("the planner found no gold standard in any imported vertebra (see the warnings above)")
+    return out
+
+
+def imported_instances(humans: Sequence[str], source: str, path: str, levels: Sequence[str] = LEVELS,
+                       sides: Sequence[str] = SIDES, cache: bool = True, **kwargs) -> list[Instance]:
+    """Instances of one imported anatomy (a NIfTI label map or a folder of vertebra meshes),
+    the Hydra anatomy group's builder for ``anatomy=nifti`` / ``anatomy=mesh``.
+
+    Args:
+        humans: the protocol's pool, ``[name]``: the one name the instances are labelled with
+            (what ``human=`` refers to); more than one name is refused (one file = one patient).
+        source: "nifti" or "mesh" (``psp.anatomy.sources.load_anatomy``).
+        path: the label map file or the mesh folder.
+        levels, sides: which instances to keep.
+        cache: the planner's on-disk cache.
+        **kwargs: the importer's own keywords (ct_path, label_map, spacing, units, axes, human
+            for the mesh's soft tissue, ...; docs/real_anatomy.md).
+    """
+    import dataclasses
+
+    from psp.anatomy.sources import load_anatomy
+
+    humans = list(humans)
+    if len(humans) != 1:
+        raise ValueError(f"an imported anatomy is one patient: anatomy.humans must hold one name, got {humans}")
+    if path is None:
+        raise ValueError(f"anatomy.path is required for anatomy={source}: the {source} file or folder to import")
+    levels = check_levels(levels)
+    anatomies = [dataclasses.replace(a, human=humans[0])
+                 for a in load_anatomy(source, path=path, levels=levels, **kwargs) if a.level in levels]
+    if not anatomies:
+        raise ValueError(f"{path}: none of the levels {levels} could be imported (see the warnings above)")
+    planner = GoldStandardPlanner(cache_dir=None if cache else "")
+    return plan_imported(anatomies, sides, planner)
