@@ -29,7 +29,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from psp import runs
 from psp.config import PROTOCOLS, TrainConfig
-from psp.models import Agent, make_agent
+from psp.models import Agent, SafetyFilter, make_agent
 from psp.models.actor_critic import CRITIC_FEATURES_KEY, FEATURES_KEY
 from psp.objectives import PPO_LOSS_TERMS, WEIGHTS_KEY, SafetyEnsembleLoss, make_ppo_loss
 
@@ -185,14 +185,18 @@ class EpisodeTracker:
 
 @torch.no_grad()
 def evaluate(env: EnvBase, policy: TensorDictModuleBase, episodes: int, deterministic: bool = True,
-             gs_penetration: torch.Tensor | None = None, max_steps: int = 10_000) -> dict[str, float]:
+             gs_penetration: torch.Tensor | None = None, max_steps: int = 10_000,
+             seed: int | None = None) -> dict[str, float]:
     """Run ``episodes`` trajectories (batches of ``env.batch_size``) and summarise them.
 
     Returns safe_rate (% of trajectories never unsafe), penetration_mm and damage_mm (final,
     mean), safe_penetration_mm (final penetration with unsafe trajectories counted as 0), penetration_gs_pct (final penetration / the GS ideal of its instance, %, when
     ``gs_penetration`` float[num_instances] is given), intervention_rate (% of steps where the
-    filter acted, when the policy has one) and episodes.
+    filter acted, when the policy has one) and episodes. ``seed`` re-seeds the env first, so
+    policies evaluated with the same seed start from the same poses and instances.
     """
+    if seed is not None:
+        env.set_seed(int(seed))
     n_env = int(env.batch_size[0])
     stats: dict[str, list[torch.Tensor]] = {k: [] for k in ("safe", "pen", "dam", "gs", "interv")}
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
@@ -571,11 +575,13 @@ class Trainer:
         return results
 
     def final_evaluation(self) -> dict[str, Any]:
-        """Evaluate without and with the filter on the protocol's test humans; write eval.json."""
+        """Evaluate without and with the filter (the configured rule, its lambda sweep and the
+        other margin rule) on the protocol's test humans; write eval.json."""
         cfg, ev = self.cfg, self.cfg.evaluation
         instances = build_instances(cfg.anatomy, self.protocol.eval_humans)
         env = make_env(cfg, instances, num_envs=int(ev.num_envs), seed=int(cfg.seed) + 12345, augment=False)
         gs = self._gs_table(instances)
+        eval_seed = int(cfg.seed) + 12345
         filt = self.agent.filter
         default_lmbda = filt.lmbda
         result: dict[str, Any] = {
@@ -584,17 +590,27 @@ class Trainer:
             "eval_humans": list(self.protocol.eval_humans),
             "frames": self.frames,
             "deterministic": bool(ev.deterministic),
-            "without_filter": evaluate(env, self.agent.policy(False), int(ev.episodes), ev.deterministic, gs),
+            "without_filter": evaluate(env, self.agent.policy(False), int(ev.episodes), ev.deterministic, gs,
+                                       seed=eval_seed),
         }
         try:
             for lmbda in [default_lmbda, *[float(x) for x in cfg.safety.eval_lmbdas]]:
                 filt.lmbda = lmbda
                 key = "with_filter" if lmbda == default_lmbda else f"with_filter_lambda_{lmbda:g}"
-                result[key] = evaluate(env, self.agent.policy(True), int(ev.episodes), ev.deterministic, gs)
+                result[key] = evaluate(env, self.agent.policy(True), int(ev.episodes), ev.deterministic, gs,
+                                       seed=eval_seed)
                 result[key]["lmbda"] = lmbda
                 result[key]["margin"] = filt.margin if filt.margin_by_region is None else "forward_step"
         finally:
             filt.lmbda = default_lmbda
+        # the other margin rule on the same episodes (SPEC 9: evaluate both; no retraining)
+        if filt.margin_by_region is None:
+            other, key = SafetyFilter(lmbda=default_lmbda, margin_by_region=forward_steps(cfg)), "with_filter_forward_step"
+        else:
+            other, key = SafetyFilter(lmbda=default_lmbda, margin=0.0), "with_filter_margin_0"
+        policy = TensorDictSequential(self.agent.actor, self.agent.safety, other.to(self.device))
+        result[key] = evaluate(env, policy, int(ev.episodes), ev.deterministic, gs, seed=eval_seed)
+        result[key]["lmbda"] = default_lmbda
         env.close()
         flat = {}
         for k, v in result.items():
