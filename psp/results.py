@@ -81,8 +81,11 @@ def by_protocol(infos: Sequence[RunInfo]) -> dict[str, list[RunInfo]]:
 
 
 def learning_curves(infos: Sequence[RunInfo]) -> dict[str, dict[str, tuple[list[int], list[float]]]]:
-    """{run label: {metric: (frames, values)}} from each run's metrics/scalars CSVs."""
-    return {r.label: _runs.read_metrics(r.path) for r in infos}
+    """{run label: {metric: (frames, values)}} from each run's metrics/scalars CSVs; runs that share a
+    label (same protocol, human and seed) are told apart by their folder names."""
+    labels = [r.label for r in infos]
+    return {(r.label if labels.count(r.label) == 1 else f"{r.label} {r.path.name}"): _runs.read_metrics(r.path)
+            for r in infos}
 
 
 def load_results(path: str | Path) -> list[dict]:

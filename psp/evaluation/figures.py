@@ -166,7 +166,15 @@ def plot_learning_curves(curves: Mapping[str, Mapping[str, tuple[Sequence[float]
         ax.set_xlabel("frames")
         ax.set_title(m)
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    handles, labels = [], []
+    for ax in axes[0]:  # one legend for all panels, below them (a run may miss a metric)
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    if handles:
+        fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=min(3, len(labels)),
+                   fontsize=8)
     if title:
         fig.suptitle(title)
     return save_figure(fig, path)
