@@ -41,7 +41,10 @@ class CheckpointError(RuntimeError):
 
 
 def _atomic_replace(path: Path, write) -> Path:
-    """Write via ``write(file_object)`` into a temp file next to ``path``, fsync, os.replace."""
+    """Write via ``write(file_object)`` into a temp file next to ``path``, fsync, os.replace.
+
+    The result gets the usual 0644 permissions (``tempfile.mkstemp`` creates 0600 files).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -50,6 +53,7 @@ def _atomic_replace(path: Path, write) -> Path:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -84,7 +84,7 @@ def test_interrupted_evaluation_leaves_no_table(run, tmp_path, monkeypatch):
     def broken(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr("psp.evaluation.atomic.os.replace", broken)
+    monkeypatch.setattr("psp.runs.os.replace", broken)  # the one atomic-write implementation
     with pytest.raises(OSError):
         ev.write_results(res, tmp_path, figures=False)
     assert (tmp_path / "results.csv").read_text() == "old"
