@@ -44,14 +44,12 @@ def test_gs_follower_and_random_on_duke_l3(tmp_path):
 
 @pytest.mark.slow
 def test_gs_follower_on_every_synthetic_human():
-    """All levels of all five humans. Horizon 300, not the SPEC's 200: behind Fats' 50 mm of fat and
-    Jeduk's 57 mm of muscle over L5 the side corrections in soft tissue (0.4 mm a step) and the
-    4 mm soft-tissue steps do not fit in 200 steps; measured at 200 steps (seed 1, 10 episodes):
-    Fats 92.6 %, Jeduk 91.5 % of the ideal (one Jeduk L5 episode stops at 36 %), the others 96-98 %;
-    at 300 steps every human reaches 96-98 %."""
+    """All levels of all five humans at the SPEC horizon (200 steps). Before commit c8e9142 (the
+    gs_follower that looked at the lateral error far ahead) Fats and Jeduk ran out of steps
+    (92.6 % and 91.5 % of the ideal, seed 1); since then every human reaches 96-98 %."""
     humans = ["Duke", "Ella", "Fats", "Glenn", "Jeduk"]
     res = evaluate_scripted(["gs_follower"], humans, {**ANATOMY, "levels": ["L1", "L2", "L3", "L4", "L5"]},
-                            {**ENV, "horizon": 300}, episodes=10, seed=1)
+                            {**ENV, "horizon": 200}, episodes=10, seed=1)
     assert [r["human"] for r in res.summary] == humans
     # Not always 100 % safe: a GS that passes within about a voxel of no-go (seen on Ella/L4/left
     # and Fats/L3/left) lets a drill that follows it up to the lateral deadband graze the no-go
