@@ -347,6 +347,13 @@ class Trainer:
                 f"algo.frames_per_batch={a.frames_per_batch} must be a multiple of the env's "
                 f"batch size {n_env}"
             )
+        horizon = (cfg.env or {}).get("horizon")
+        if horizon is not None and a.frames_per_batch // n_env < int(horizon):
+            log.warning(
+                "algo.frames_per_batch=%d gives %d steps per env and batch, less than the horizon %d: "
+                "episodes start together, so each batch sees only part of an episode's phases; "
+                "frames_per_batch = num_envs x horizon avoids that", a.frames_per_batch,
+                a.frames_per_batch // n_env, int(horizon))
         self.grid_shape = tuple(int(s) for s in self.env.observation_spec["observation"].shape[-3:])
         self.agent: Agent = make_agent(self.grid_shape, cfg.model, cfg.safety,
                                        margin_by_region=forward_steps(cfg))
