@@ -105,6 +105,12 @@ class AlgoConfig:
     adam_eps: float = 1e-5
     max_grad_norm: float = 0.5  # gradient clipping of actor and critic
     reward_scale: float = 1.0  # rewards are multiplied by this before GAE
+    # start-pose curriculum (training env only; evaluation always uses the SPEC's starts):
+    # Simulator.start_align = start_align * max(0, 1 - progress / start_align_until), progress =
+    # frames / total_frames; each reset then blends a start a = start_align_now * U[0, 1] of the
+    # way towards the GS-aligned pose (docs/training.md, "Start-pose curriculum")
+    start_align: float = 0.0  # 0 = off; 1 = the first batches may start on the GS axis
+    start_align_until: float = 0.5  # fraction of total_frames over which it falls to 0
     loss: PPOLossConfig = field(default_factory=PPOLossConfig)
     gae: GAEConfig = field(default_factory=GAEConfig)
 

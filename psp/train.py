@@ -371,6 +371,24 @@ class Trainer:
         self.best: float | None = None
         self.tracker = EpisodeTracker(n_env)
         self.gs_penetration = self._gs_table(self.instances)
+        self.start_align = 0.0
+        self.apply_curriculum()
+
+    def apply_curriculum(self) -> float:
+        """Set the training env's start-pose curriculum for the current frame count; returns it."""
+        a = self.cfg.algo
+        if not 0.0 <= float(a.start_align) <= 1.0:
+            raise ValueError(f"algo.start_align must lie in [0, 1] (1 = start on the GS axis), got {a.start_align}")
+        progress = self.frames / max(int(a.total_frames), 1)
+        until = float(a.start_align_until)
+        value = float(a.start_align) * max(0.0, 1.0 - progress / until) if until > 0 else 0.0
+        sim = getattr(self.env, "sim", None)
+        if sim is not None:
+            sim.start_align = value
+        elif value > 0:
+            raise TypeError(f"algo.start_align needs a DrillEnv (with .sim), got {type(self.env).__name__}")
+        self.start_align = value
+        return value
 
     def _num_envs(self) -> int | None:
         return None  # the env config decides (env.num_envs)
@@ -525,6 +543,9 @@ class Trainer:
             if self.gs_penetration is not None and "instance" in eps and "penetration_mm" in eps:
                 gs = self.gs_penetration[eps["instance"].long()].clamp_min(1e-6)
                 m["train/penetration_gs_pct"] = 100.0 * float((eps["penetration_mm"] / gs).mean())
+        r_align = _get(data, "r_align")
+        if r_align is not None:  # per-step mean of the approach shaping (0 when off), not the final step's
+            m["train/r_align"] = float(r_align.float().mean())
         return m
 
     # -- the loop --
@@ -535,6 +556,7 @@ class Trainer:
         metrics_log = Metrics(self.run_dir, cfg, run_name)
         last: dict[str, float] = {}
         if remaining > 0:
+            self.apply_curriculum()
             policy = self.agent.policy(with_filter=bool(cfg.safety.filter_during_training))
             collector = Collector(
                 self.env,
@@ -556,6 +578,8 @@ class Trainer:
                     update_s = time.perf_counter() - t0
                     self.frames += data.numel()
                     self.batches += 1
+                    m["train/start_align"] = self.start_align  # the value this batch's resets used
+                    self.apply_curriculum()  # for the next batch's resets
                     m["time/collect_s"] = collect_s
                     m["time/update_s"] = update_s
                     m["time/frames_per_s"] = data.numel() / max(collect_s + update_s, 1e-9)

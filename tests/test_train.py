@@ -74,6 +74,12 @@ def test_protocols_require_and_check_their_human():
     assert p.train_humans == p.eval_humans == ("Duke",) and not p.augment
 
 
+def test_start_curriculum_out_of_range_fails_at_start(tmp_path):
+    cfg = typed(_compose("+experiment=smoke", "algo.start_align=1.5"))
+    with pytest.raises(ValueError, match="algo.start_align"):
+        train(cfg, tmp_path)
+
+
 def test_run_folder_pattern():
     from hydra.core.global_hydra import GlobalHydra
 
@@ -117,6 +123,9 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
         assert name in metrics, name
     steps = metrics["train/reward"][0]
     assert steps == sorted(steps) and steps[-1] > 0  # stepped by collected frames
+    # start curriculum (conf/experiment/smoke.yaml): 1 - (frames / 2048) / 0.5 at 0, 512, 1024, 1536 frames
+    assert metrics["train/start_align"][1] == pytest.approx([1.0, 0.5, 0.0, 0.0])
+    assert "train/r_align" in metrics  # the approach shaping's per-step mean
     result = json.loads((run_dir / "eval.json").read_text())
     for policy in ("without_filter", "with_filter"):
         for k in ("safe_rate", "penetration_mm", "damage_mm"):

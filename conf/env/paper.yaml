@@ -16,6 +16,7 @@ wall_breach: false
 wall_tolerance: 2.0
 # reward (SPEC 6): bone, damage, enter, recover
 reward_weights: [1.0, 0.01, 0.4, 2.0]
+approach_shaping: [0.0, 0.0]  # (per mm, per rad) potential-based approach shaping; 0 = the SPEC's reward
 # motion (SPEC 4, paper Table 1): rows air, soft, cortical, cancellous; columns x, y, z (mm), beta, gamma (rad)
 motion_scale:
   - [5.00, 2.00, 2.00, 0.050, 0.020]

@@ -12,11 +12,14 @@ env:
   horizon: 32
   obs_shape: [16, 16, 8]
   obs_cell: 8.0
+  approach_shaping: [0.2, 10.0]  # exercised here; see conf/experiment/individual.yaml
 algo:
   total_frames: 2048
   frames_per_batch: 512
   ppo_epochs: 2
   minibatch_size: 256
+  start_align: 1.0        # the curriculum: 1.0, 0.5, 0, 0 for the four batches (until 0.5)
+  start_align_until: 0.5
 evaluation:
   episodes: 16
   num_envs: 16

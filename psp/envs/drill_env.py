@@ -12,7 +12,7 @@ once in ``_make_specs``. Keys (N = num_envs; all per-env scalars carry a trailin
     observation      uint8[N, X, Y, Z] in {0, 1, 2}  (0 empty, 1 drill, 2 surface point; absent
                      when SimConfig.observation is False)
     action           int64[N] in 0..10                (psp.sim.motion: 0 forward ... 10 no move)
-    reward           float[N, 1]                      r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover
+    reward           float[N, 1]                      r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover + r_align
     cost             float[N, 1] in {0, 1}            c_t = 1 - safe_t  (an observation key, see below)
     done, terminated, truncated   bool[N, 1]          terminated is always False (an unsafe state does
                                                       not end the episode); truncated = step >= horizon
@@ -22,6 +22,8 @@ once in ``_make_specs``. Keys (N = num_envs; all per-env scalars carry a trailin
     tip_region       int64[N, 1] in 0..3              air, soft, cortical, cancellous (the motion row)
     instance         int64[N, 1]                      index into env.instances
     r_bone, r_dam, r_enter, r_recover  float[N, 1]    the reward's terms, unweighted (logging)
+    r_align          float[N, 1]                      approach shaping Phi(s') - Phi(s) (0 unless
+                                                      SimConfig.approach_shaping is set; weighted)
     privileged/      (when privileged=True) the true state, for scripted policies and analysis:
         tip float[N, 3], rot float[N, 3, 3] (columns e_x, e_y, e_z), gs_entry, gs_exit,
         gs_direction float[N, 3]: world frame of the episode's (scaled) anatomy, mm.
@@ -63,7 +65,7 @@ PRIVILEGED_KEY = "privileged"
 PRIVILEGED_KEYS: tuple[str, ...] = ("tip", "rot", "gs_entry", "gs_exit", "gs_direction")
 #: float[N, 1] per-step values copied from the simulator's outputs (same names)
 FLOAT_INFO_KEYS: tuple[str, ...] = (
-    "cost", "safe_distance", "penetration_mm", "damage_mm", "r_bone", "r_dam", "r_enter", "r_recover",
+    "cost", "safe_distance", "penetration_mm", "damage_mm", "r_bone", "r_dam", "r_enter", "r_recover", "r_align",
 )
 #: every per-step key besides "observation", "reward" and the done flags
 INFO_KEYS: tuple[str, ...] = (*FLOAT_INFO_KEYS, "tip_region", "instance")

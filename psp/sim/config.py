@@ -48,6 +48,11 @@ class SimConfig:
     wall_tolerance: float = 2.0  # mm the cylinder wall may lie outside bone when wall_breach is on
     # --- reward (SPEC 6): r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover ---
     reward_weights: tuple[float, float, float, float] = (1.0, 0.01, 0.4, 2.0)
+    # potential-based approach shaping (not in the SPEC; 0 = off): r += Phi(s') - Phi(s) with
+    # Phi = -(k_mm * distance of the GS entry from the drill axis + k_rad * angle(e_x, GS)).
+    # Telescopes over an episode (sum = Phi(s_T) - Phi(s_0)), so it guides the approach without
+    # paying for anything but alignment (docs/simulator.md, "Approach shaping").
+    approach_shaping: tuple[float, float] = (0.0, 0.0)  # (k_mm per mm, k_rad per rad)
     # --- motion (SPEC 4) ---
     motion_scale: list[list[float]] = field(default_factory=lambda: _table(MOTION_SCALE))
     motion_noise: list[list[float]] = field(default_factory=lambda: _table(MOTION_NOISE))
@@ -72,6 +77,7 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         self.reward_weights = tuple(float(w) for w in self.reward_weights)  # type: ignore[assignment]
+        self.approach_shaping = tuple(float(w) for w in self.approach_shaping)  # type: ignore[assignment]
         self.obs_shape = tuple(int(v) for v in self.obs_shape)  # type: ignore[assignment]
         self.obs_center = tuple(float(v) for v in self.obs_center)  # type: ignore[assignment]
         self.start_offset = tuple(float(v) for v in self.start_offset)  # type: ignore[assignment]
@@ -94,6 +100,8 @@ class SimConfig:
             problems.append(f"tip_exit_fraction must be in [0, 1), got {self.tip_exit_fraction}")
         if len(self.reward_weights) != 4:
             problems.append(f"reward_weights needs 4 values (bone, damage, enter, recover), got {self.reward_weights}")
+        if len(self.approach_shaping) != 2 or any(not (w >= 0 and math.isfinite(w)) for w in self.approach_shaping):
+            problems.append(f"approach_shaping needs 2 finite values >= 0 (per mm, per rad), got {self.approach_shaping}")
         for name in ("motion_scale", "motion_noise"):
             t = getattr(self, name)
             if len(t) != 4 or any(len(r) != 5 for r in t):

@@ -55,9 +55,24 @@ _GOLDEN_TURN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...: pattern p is the disk t
 _CLASS_TOLERANCE = 0.2  # a disk class serves instances needing down to 80 % of its sample count
 
 OUTPUT_KEYS: tuple[str, ...] = (
-    "reward", "r_bone", "r_dam", "r_enter", "r_recover", "cost", "safe", "safe_distance",
+    "reward", "r_bone", "r_dam", "r_enter", "r_recover", "r_align", "cost", "safe", "safe_distance",
     "penetration_mm", "damage_mm", "tip_region", "tip_label", "on_target_side", "truncated", "step",
 )
+
+
+def _axis_exit(inst: Instance, direction: np.ndarray, step: float) -> np.ndarray:
+    """First point in air on the GS axis, marching from the GS entry backwards (world mm, float[3]).
+
+    Steps of half a voxel; the point where the GS axis leaves the body (the aligned start of the
+    start-pose curriculum is measured back from it). Falls back to the entry if the axis never
+    reaches air inside the grid.
+    """
+    p = np.asarray(inst.gs.entry, dtype=np.float64)
+    h = 0.5 * step
+    n = int(np.ceil(np.linalg.norm(np.asarray(inst.grid.shape) * inst.grid.spacing) / h))
+    pts = p[None] - h * np.arange(1, n + 1)[:, None] * direction[None]
+    air = np.flatnonzero(inst.grid.label_at(pts) == AIR)
+    return pts[air[0]] if len(air) else p
 
 
 def disk_classes(sizes: Sequence[int], tolerance: float = _CLASS_TOLERANCE) -> tuple[list[int], list[int]]:
@@ -198,6 +213,11 @@ class Simulator:
         self._grid_of = torch.tensor(grid_of, dtype=torch.int64)
         self._diameter = torch.tensor(d, dtype=torch.float32)
         self._entry = torch.tensor(np.stack([inst.gs.entry for inst in self.instances]), dtype=torch.float32)
+        gs_dir = np.stack([np.asarray(inst.gs.exit, float) - np.asarray(inst.gs.entry, float) for inst in self.instances])
+        gs_dir /= np.linalg.norm(gs_dir, axis=1, keepdims=True)
+        self._gs_dir = torch.tensor(gs_dir, dtype=torch.float32)
+        self._gs_skin = torch.tensor(np.stack([_axis_exit(inst, dv, s) for inst, dv in zip(self.instances, gs_dir)]),
+                                     dtype=torch.float32)
         self._midline = torch.tensor([inst.midline_x for inst in self.instances], dtype=torch.float32)
         self._side = torch.tensor([inst.side_sign for inst in self.instances], dtype=torch.float32)
 
@@ -214,11 +234,15 @@ class Simulator:
         else:
             self._ahead_fn, self._drill_fn = ahead_pass, drill_pass
         self._scratch = torch.empty(0, dtype=torch.int32)
+        #: start-pose curriculum knob in [0, 1] (not a SimConfig field: a training schedule sets it,
+        #: evaluation keeps 0 = the SPEC's start distribution). Each reset draws a = start_align * U[0, 1]
+        #: per drill and moves the start pose the fraction a of the way to the GS-aligned pose.
+        self.start_align = 0.0
         self.to(self.device)
 
     # ------------------------------------------------------------------ plumbing
     _TENSORS = ("_ordinal", "_center", "_grid_shape", "_grid_origin", "_skin", "_skin_offset", "_surface",
-                "_grid_of", "_diameter", "_entry", "_midline", "_side", "_actions", "_scale_tab",
+                "_grid_of", "_diameter", "_entry", "_gs_dir", "_gs_skin", "_midline", "_side", "_actions", "_scale_tab",
                 "_noise_tab", "_region_of_label", "_weights", "_class_of", "_class_c")
 
     def to(self, device: torch.device | str) -> Simulator:
@@ -384,6 +408,8 @@ class Simulator:
         above the target pedicle, the episode's surface noise. The start pose: tip at the GS
         entry's (x, z) + U[start_offset] each, ``start_height`` above the skin of that column
         along -y; e_x tilted from +y by U[start_tilt_deg] toward a uniform azimuth.
+        With ``start_align`` > 0 (the training curriculum) the pose is blended towards the
+        GS-aligned one by a = start_align * U[0, 1] per drill (see ``__init__``).
         ``tip`` float[N, 3] / ``rot`` float[N, 3, 3] replace the drawn start pose (tests,
         scripted evaluation from a given pose); the random draws are made all the same.
         Returns (state, outputs) with the step outputs of the start pose (reward terms 0).
@@ -412,6 +438,21 @@ class Simulator:
         theta = tlo + (thi - tlo) * u[:, 3]
         phi = 2.0 * math.pi * u[:, 4]
         ex = torch.stack([torch.sin(theta) * torch.cos(phi), torch.cos(theta), torch.sin(theta) * torch.sin(phi)], -1)
+        if self.start_align > 0:
+            # curriculum: the aligned pose has the tip on the GS axis, the same height behind the
+            # point where that axis leaves the body, shifted by the same (x, z) offsets, and e_x
+            # along the GS; a = start_align * u5 blends towards it (position and direction)
+            a = (float(self.start_align) * u[:, 5])[:, None]
+            d_gs = self._gs_direction(inst, sc)
+            skin = c + sc * (self._gs_skin[inst] - c)
+            tip_a = skin - (y_skin - y0)[:, None] * d_gs
+            tip_a = tip_a + torch.stack([x0 - entry[:, 0], torch.zeros_like(x0), z0 - entry[:, 2]], -1)
+            tip_new = tip_new + a * (tip_a - tip_new)
+            # keep the blended start in air: at least start_height[0] above its own skin column
+            y_cap = self._skin_y(grid, sc, tip_new[:, 0], tip_new[:, 2]) - hlo
+            tip_new = torch.cat([tip_new[:, :1], torch.minimum(tip_new[:, 1:2], y_cap[:, None]), tip_new[:, 2:]], -1)
+            ex = ex + a * (d_gs - ex)
+            ex = ex / ex.norm(dim=-1, keepdim=True)
         rot_new = frame_from_direction(ex)
         if tip is not None:
             tip_new = tip.to(dev, torch.float32).reshape(n, 3)
@@ -450,8 +491,30 @@ class Simulator:
         new.cost = torch.where(mask, cost, state.cost)
         new.region = torch.where(mask, region, state.region)
         zero = torch.zeros(n, device=dev)
-        out = self._outputs(new, zero, zero, zero, zero, zero, cost, safe, l_safe, tip_label)
+        out = self._outputs(new, zero, zero, zero, zero, zero, zero, cost, safe, l_safe, tip_label)
         return new, out
+
+    def _gs_direction(self, inst: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+        """Unit GS direction (entry -> exit) in the scaled world, float[N, 3]."""
+        d = scale * self._gs_dir[inst]
+        return d / d.norm(dim=-1, keepdim=True)
+
+    def potential(self, tip: torch.Tensor, rot: torch.Tensor, inst: torch.Tensor, grid: torch.Tensor,
+                  scale: torch.Tensor) -> torch.Tensor:
+        """Approach potential Phi = -(k_mm * |GS entry off the drill axis| + k_rad * angle(e_x, GS)), float[N].
+
+        Distance: |(q - p) - ((q - p) . e_x) e_x| for the scaled GS entry q and tip p (the axis as
+        an infinite line, so forward and backward motion leave it unchanged); angle:
+        arccos(e_x . d_GS) in rad. 0 when ``approach_shaping`` is (0, 0).
+        """
+        k_mm, k_rad = self.config.approach_shaping
+        c = self._center[grid]
+        q = c + scale * (self._entry[inst] - c)
+        ex = rot[..., 0]
+        v = q - tip
+        perp = (v - (v * ex).sum(-1, keepdim=True) * ex).norm(dim=-1)
+        cos = (ex * self._gs_direction(inst, scale)).sum(-1).clamp(-1.0, 1.0)
+        return -(k_mm * perp + k_rad * torch.acos(cos))
 
     def _skin_y(self, grid, scale, x, z):
         """World y of the skin (outer face of the first non-air voxel) of the column at (x, z)."""
@@ -505,19 +568,25 @@ class Simulator:
         bone_sum = state.bone_sum + r_bone
         r_enter = -(1.0 - state.cost) * cost * bone_sum  # -(1 - c_prev) c sum(r_bone)
         r_recover = cost * ((action == BACKWARD).float() - (action == FORWARD).float())
+        if any(self.config.approach_shaping):
+            r_align = (self.potential(tip, rot, state.instance, state.grid, state.scale)
+                       - self.potential(state.tip, state.rot, state.instance, state.grid, state.scale))
+        else:
+            r_align = torch.zeros_like(r_recover)
         new = SimState(tip=tip, rot=rot, diameter=state.diameter, instance=state.instance, grid=state.grid,
                        scale=state.scale, step=state.step + 1, region=self._region_of_label[tip_label.long()],
                        penetration=pen, damage=dam, damage_voxels=dam_vox, cost=cost, bone_sum=bone_sum,
                        record=state.record, surface=state.surface, groups=groups)
-        out = self._outputs(new, r_bone, r_dam, r_enter, r_recover, None, cost, safe, l_safe, tip_label)
+        out = self._outputs(new, r_bone, r_dam, r_enter, r_recover, r_align, None, cost, safe, l_safe, tip_label)
         return new, out
 
-    def _outputs(self, st, r_bone, r_dam, r_enter, r_recover, reward, cost, safe, l_safe, tip_label):
+    def _outputs(self, st, r_bone, r_dam, r_enter, r_recover, r_align, reward, cost, safe, l_safe, tip_label):
         w = self._weights
         if reward is None:
-            reward = w[0] * r_bone + w[1] * r_dam + w[2] * r_enter + w[3] * r_recover
+            reward = w[0] * r_bone + w[1] * r_dam + w[2] * r_enter + w[3] * r_recover + r_align
         out = {
             "reward": reward, "r_bone": r_bone, "r_dam": r_dam, "r_enter": r_enter, "r_recover": r_recover,
+            "r_align": r_align,
             "cost": cost, "safe": safe, "safe_distance": l_safe, "penetration_mm": st.penetration,
             "damage_mm": st.damage, "tip_region": st.region, "tip_label": tip_label.long(),
             "on_target_side": self._on_target_side(st.tip, st.instance, st.grid, st.scale),

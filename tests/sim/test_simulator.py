@@ -48,8 +48,8 @@ def test_outputs_have_the_documented_shapes(sim):
     assert set(OUTPUT_KEYS) | {"observation"} == set(out)
     for k in OUTPUT_KEYS:
         assert out[k].shape == (5,), k
-    for k in ("reward", "r_bone", "r_dam", "r_enter", "r_recover", "cost", "safe_distance", "penetration_mm",
-              "damage_mm"):
+    for k in ("reward", "r_bone", "r_dam", "r_enter", "r_recover", "r_align", "cost", "safe_distance",
+              "penetration_mm", "damage_mm"):
         assert out[k].dtype == torch.float32, k
     for k in ("tip_region", "tip_label", "step"):
         assert out[k].dtype == torch.int64, k
@@ -58,7 +58,8 @@ def test_outputs_have_the_documented_shapes(sim):
     assert (out["step"] == 2).all() and state.rot.shape == (5, 3, 3)
     w = sim.config.reward_weights
     assert torch.allclose(out["reward"], w[0] * out["r_bone"] + w[1] * out["r_dam"] + w[2] * out["r_enter"]
-                          + w[3] * out["r_recover"])
+                          + w[3] * out["r_recover"] + out["r_align"])
+    assert (out["r_align"] == 0).all()  # approach shaping is off by default (the SPEC's reward)
 
 
 def test_same_seed_same_rollout(sim):
@@ -216,3 +217,74 @@ def test_compiled_kernels_match_eager(inst):
         outs.append(outs_c[-1])
     for k in ("penetration_mm", "damage_mm", "safe_distance", "cost", "reward"):
         assert torch.allclose(outs[0][k], outs[1][k], atol=1e-4), k
+
+
+# ---------------------------------------------------------------- approach shaping, start curriculum
+def _shaped(inst, k_mm=0.5, k_rad=3.0):
+    return Simulator(inst, SimConfig(observation=False, approach_shaping=(k_mm, k_rad)))
+
+
+def test_approach_shaping_pays_the_potential_difference_worked_by_hand(inst):
+    """Slab GS: entry (0, 61, 0), direction +y. Tip on the axis at y = 10 (air), e_x = +y: Phi = 0.
+
+    +y of B (action 2, 2 mm in air): the entry is 2 mm off the axis -> r = -0.5 * 2 = -1.
+    Forward (5 mm along the axis): distance and angle unchanged -> r = 0.
+    From the on-axis pose, +gamma (0.02 rad about e_z, at the tip, which is 51 mm from the
+    entry): distance 51 sin(0.02), angle 0.02 -> r = -(0.5 * 51 sin 0.02 + 3 * 0.02).
+    """
+    sim = _shaped(inst)
+    zero = torch.zeros(1, 5)
+    tip, rot = straight(1, x=0.0, y=10.0)
+    start = dict(instance=torch.zeros(1, dtype=torch.int64), tip=tip, rot=rot)
+    state, out = sim.initial_state(1, torch.Generator().manual_seed(0), **start)
+    assert float(out["r_align"]) == 0.0
+    assert float(sim.potential(state.tip, state.rot, state.instance, state.grid, state.scale)) == pytest.approx(0.0, abs=1e-5)
+    s1, o1 = sim.step(state, torch.tensor([2]), unit_noise=zero)
+    assert float(o1["r_align"]) == pytest.approx(-1.0, abs=1e-4)
+    _, o2 = sim.step(s1, torch.tensor([0]), unit_noise=zero)
+    assert float(o2["r_align"]) == pytest.approx(0.0, abs=1e-4)
+    _, o3 = sim.step(state, torch.tensor([8]), unit_noise=zero)
+    assert float(o3["r_align"]) == pytest.approx(-(0.5 * 51.0 * math.sin(0.02) + 3.0 * 0.02), abs=1e-4)
+    w = sim.config.reward_weights
+    assert float(o3["reward"]) == pytest.approx(float(w[0] * o3["r_bone"] + w[1] * o3["r_dam"] + w[2] * o3["r_enter"]
+                                                      + w[3] * o3["r_recover"] + o3["r_align"]), abs=1e-6)
+
+
+def test_approach_shaping_telescopes_over_a_rollout(inst):
+    """sum_t r_align = Phi(s_T) - Phi(s_0) for any actions and noise: it cannot be farmed."""
+    sim = _shaped(inst, 0.2, 10.0)
+    g = torch.Generator().manual_seed(3)
+    state, _ = sim.initial_state(16, g)
+    phi0 = sim.potential(state.tip, state.rot, state.instance, state.grid, state.scale)
+    total = torch.zeros(16)
+    for _ in range(30):
+        state, out = sim.step(state, torch.randint(0, 11, (16,), generator=g), g)
+        total += out["r_align"]
+    phi = sim.potential(state.tip, state.rot, state.instance, state.grid, state.scale)
+    assert torch.allclose(total, phi - phi0, atol=1e-3)
+
+
+def test_bad_approach_shaping_is_refused():
+    with pytest.raises(ValueError, match="approach_shaping"):
+        SimConfig(approach_shaping=(-1.0, 0.0))
+    with pytest.raises(ValueError, match="approach_shaping"):
+        SimConfig(approach_shaping=(1.0,))
+
+
+def test_start_curriculum_turns_starts_towards_the_gs_and_keeps_them_in_air(inst):
+    """Same seed, start_align 0 vs 1: every drill's angle to the GS (+y) shrinks or stays, all starts
+    stay in air, and start_align = 0 is the SPEC's start distribution itself."""
+    cfg = SimConfig(observation=False, start_tilt_deg=(10.0, 20.0))
+    plain, curr = Simulator(inst, cfg), Simulator(inst, cfg)
+    s0, o0 = plain.initial_state(256, torch.Generator().manual_seed(5))
+    curr.start_align = 0.0
+    s0b, _ = curr.initial_state(256, torch.Generator().manual_seed(5))
+    assert torch.equal(s0.tip, s0b.tip) and torch.equal(s0.rot, s0b.rot)
+    curr.start_align = 1.0
+    s1, o1 = curr.initial_state(256, torch.Generator().manual_seed(5))
+    up = torch.tensor([0.0, 1.0, 0.0])
+    a0 = torch.acos((s0.rot[:, :, 0] @ up).clamp(-1, 1))
+    a1 = torch.acos((s1.rot[:, :, 0] @ up).clamp(-1, 1))
+    assert (a1 <= a0 + 1e-5).all() and a1.mean() < 0.6 * a0.mean()  # a = U[0, 1]: on average half way
+    assert (o1["tip_region"] == 0).all() and (o1["cost"] == 0).all()
+    assert (s1.tip[:, 1] < 20.0).all()  # above the skin (air is y < 20 mm)
