@@ -13,7 +13,7 @@ step for all N envs per ``step``; NumPy arrays out.
 - reward float32[N]; terminated bool[N] (always False: an unsafe state does not end an
   episode); truncated bool[N] (step >= horizon).
 - info: "cost" float32[N], and ``INFO_KEYS`` ("safe_distance", "penetration_mm", "damage_mm",
-  "tip_region", "instance", "r_bone", "r_dam", "r_enter", "r_recover"), each with its
+  "tip_region", "instance", "r_bone", "r_dam", "r_enter", "r_recover", "r_align"), each with its
   Gymnasium mask "_<key>" (all True: every env reports every key every step).
 - autoreset (``metadata["autoreset_mode"]``): ``NEXT_STEP`` (Gymnasium's default) or
   ``SAME_STEP``. NEXT_STEP: the step after an episode ends resets those envs and ignores their
