@@ -10,15 +10,23 @@ Definitions (all lengths mm, world frame W; ``u`` = unit drilling direction):
 * Bone = cortical or cancellous. The vertebra = the largest 6-connected bone component
   (neighbouring endplates in the grid are separate components).
 * Side: "left" = x > midline_x, "right" = x < midline_x.
+* Pedicle section: a coronal section of the side's bone that does not reach the midline (the
+  arch and the body do) and of which at most ``max_canal_overlap`` lies over the spinal canal
+  (nearer the midline than the canal reaches at the same height): the pedicle is the bridge
+  between body and posterior elements lateral of the canal, while the lamina and pars roof it.
 * Isthmus plane: the coronal plane y = y_i between the posterior arch (the posterior
   ``arch_share`` of the side's bone volume) and the body centre (deepest point of the bone's
-  distance transform) where the side's bone cross-section is smallest among those with at
-  least ``narrowing_ratio`` times more bone somewhere behind and somewhere in front: the
-  bridge between arch and body. On a plateau of near-equal areas (a straight
-  pedicle) the middle of the plateau is taken. Where the bone does not narrow (a broad L5
-  pedicle merging with its transverse process, a smoothed mesh) the plane through the spinal
-  canal (the no-go beside the midline behind the body) is used: its sides are the pedicles.
-  Candidate axes pass through a lattice of points on the side's bone in that slice.
+  distance transform) where the side's bone cross-section is smallest among the pedicle
+  sections with at least ``narrowing_ratio`` times more bone somewhere in front and, lateral
+  of the canal, somewhere behind: the bridge between arch and body. (The bone behind is
+  counted lateral of the canal so that the narrowing where the pars, over the canal, gives way
+  to the pedicle is not taken for the pedicle's own waist.) On a plateau of near-equal areas
+  (a straight pedicle) the middle of the plateau is taken. Where the pedicle does not narrow
+  (a broad L5 pedicle merging with its transverse process, a smoothed mesh) the plane through
+  the spinal canal (the no-go beside the midline behind the body) is used: its sides are the
+  pedicles; if that plane is not a pedicle section (a long canal behind a short pedicle), the
+  middle of the run of pedicle sections nearest the body. Candidate axes pass through a
+  lattice of points on the side's bone in that slice.
 * An axis is parametrised by its isthmus point p and direction u: x(s) = p + s u.
   u = (-sign sin(t) cos(a), cos(t) cos(a), sin(a)), sign = +1 left / -1 right, with
   t = transverse angle (medial convergence, from +y toward the midline) and
@@ -43,6 +51,10 @@ Definitions (all lengths mm, world frame W; ``u`` = unit drilling direction):
   with ``exit_on_side`` (default), stay on the target side of the midline (SPEC 6 pays
   penetration only while the tip is on the target side).
 * Pedicle axis: the axis of the PW cylinder (``GoldStandard.pedicle_axis``).
+* Clearance: the exit and the GS are searched for the cylinder of diameter
+  D = d + 2 ``clearance_mm`` (contained and ``is_safe`` as above, the drill of diameter d
+  too), so the GS drill keeps that much bone around it; its lengths are the d drill's. A
+  pedicle too narrow for that gets the GS without clearance (with a warning).
 * GS = among axes whose exit exists, the one whose drill (tip at the exit, extending
   ``drill_length_mm`` back, which leaves the body) has the largest
   ``psp.sim.measure.cancellous_length``. Ideal penetration = that length, ideal damage =
@@ -68,6 +80,7 @@ import json
 import math
 import os
 import tempfile
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,7 +97,7 @@ from psp.sim.frames import frame_from_direction
 from psp.sim.grids import GridBank
 from psp.sim.measure import bone_mask, cancellous_length, is_safe, preserve_length
 
-PLANNER_VERSION = "2"  # bump whenever planner results change (the cache keys on it)
+PLANNER_VERSION = "3"  # bump whenever planner results change (the cache keys on it)
 _DTYPE = torch.float32
 
 
@@ -206,6 +219,7 @@ class _Prepared:
         ys = np.nonzero(core.any(axis=(0, 2)))[0] + self.bone_lo[1] + 2
         self.y_range = (float(grid.index_to_world([0, ys[0], 0])[1]), float(grid.index_to_world([0, ys[-1], 0])[1]))
         self.canal_y = self._canal_y(labels)
+        self.canal_reach = {sign: self._canal_reach(labels, sign) for sign in (1, -1)}
         self.bank = GridBank([grid], device=self.device)
         self.grid_index = torch.zeros(1, dtype=torch.int64, device=self.device)
 
@@ -225,6 +239,25 @@ class _Prepared:
         counts = (box == NOGO).sum(axis=(0, 2))
         j = float(np.average(np.arange(box.shape[1]), weights=counts))
         return float(g.index_to_world([0, lo[1] + j, 0])[1])
+
+    def _canal_reach(self, labels: np.ndarray, sign: int, half_width_mm: float = 12.0) -> np.ndarray:
+        """How far (mm) the spinal canal (the no-go of ``_canal_y``) reaches from the midline
+        toward one side (sign +1 left, -1 right) at each height of the vertebra's box.
+        float[K] over the box's z indices; -inf where the canal has no voxel at that height."""
+        g, mid = self.grid, float(self.anat.midline_x)
+        shape = np.array(self.bone.shape)
+        lo = np.maximum(self.bone_lo, 0)
+        hi = np.minimum(self.bone_lo + shape, np.array(g.shape))
+        j1 = int(np.clip(g.world_to_index(self.body_center)[1], lo[1], hi[1]))
+        box = labels[lo[0]:hi[0], lo[1]:j1, lo[2]:hi[2]] == NOGO  # behind the body centre
+        x = g.index_to_world(np.stack([np.arange(lo[0], hi[0]), np.zeros(hi[0] - lo[0]),
+                                       np.zeros(hi[0] - lo[0])], -1))[:, 0]
+        w = sign * (x - mid)
+        box &= ((w > 0) & (w < half_width_mm))[:, None, None]
+        reach = np.full(int(shape[2]), -np.inf)
+        ii, _, kk = np.nonzero(box)
+        np.maximum.at(reach, kk + lo[2] - self.bone_lo[2], w[ii])
+        return reach
 
     def edt_at(self, pts: torch.Tensor) -> torch.Tensor:
         """Trilinear distance to the bone surface (mm; <= 0 outside). float[N, S, 3] -> float[N, S]."""
@@ -289,6 +322,12 @@ class GoldStandardPlanner:
         entry_zone_factor: the entry zone behind the containment start is this times D.
         into_body_mm: PW cylinders and GS exits must reach this far anterior of the isthmus.
         tip_margin_mm: the exit point is pulled back this far from the deepest contained tip.
+        clearance_mm: the GS leaves this much bone around the drill: its axis and exit are
+            searched for a cylinder of diameter d + 2 * clearance_mm (contained and safe, as
+            below), while PW, d and the reported lengths are the drill's (diameter d). With 0,
+            some GS passed within a voxel of the cortex exit or of no-go, and the scripted
+            gs_follower, which follows the GS up to its deadband under motion noise, breached
+            there in 1-4 % of its episodes (docs/anatomy.md).
         exit_on_side: the exit point must lie on the target side, at least
             ``exit_side_margin_mm`` from the mid-sagittal plane (SPEC 6 pays penetration only
             while the tip is on the target side, so a GS that crosses the midline would set
@@ -299,6 +338,10 @@ class GoldStandardPlanner:
             plane, see the module docstring).
         arch_share: the posterior arch's least share of a side's bone volume: the isthmus is
             searched in front of that share, and the canal's plane must have it behind.
+        max_canal_overlap: the largest share of a pedicle section's bone that may lie over the
+            spinal canal (``_pedicle_sections``). The isthmus sections of all the data sets here
+            have at most 0.11; the pars waist of the TotalSegmentator example's L5, which the
+            area rule alone took for its isthmus, 0.31-0.35.
         axial_step_factor: axial step of the exact cylinder sampling = factor * grid spacing.
         disk_density: cross-section density of the exact sampling (``psp.sim.cylinder.disk_size``).
         num_seeds: screened axes kept (after suppressing near-duplicates) for refinement.
@@ -328,10 +371,12 @@ class GoldStandardPlanner:
         entry_zone_factor: float = 1.0,
         into_body_mm: float = 10.0,
         tip_margin_mm: float = 0.0,
+        clearance_mm: float = 0.5,
         exit_on_side: bool = True,
         exit_side_margin_mm: float = 0.0,
         narrowing_ratio: float = 1.25,
         arch_share: float = 0.1,
+        max_canal_overlap: float = 0.2,
         axial_step_factor: float = 0.5,
         disk_density: float = 1.25,
         num_seeds: int = 4,
@@ -359,7 +404,7 @@ class GoldStandardPlanner:
             if not v > 0:
                 raise ValueError(f"{name} must be > 0, got {v}")
         for name, v in dict(entry_zone_factor=entry_zone_factor, into_body_mm=into_body_mm,
-                            tip_margin_mm=tip_margin_mm).items():
+                            tip_margin_mm=tip_margin_mm, clearance_mm=clearance_mm).items():
             if not v >= 0:
                 raise ValueError(f"{name} must be >= 0, got {v}")
         if not narrowing_ratio >= 1:
@@ -383,10 +428,14 @@ class GoldStandardPlanner:
         self.entry_zone_factor = float(entry_zone_factor)
         self.into_body_mm = float(into_body_mm)
         self.tip_margin_mm = float(tip_margin_mm)
+        self.clearance_mm = float(clearance_mm)
         self.exit_on_side = bool(exit_on_side)
         self.exit_side_margin_mm = float(exit_side_margin_mm)
         self.narrowing_ratio = float(narrowing_ratio)
         self.arch_share = float(arch_share)
+        if not 0 <= max_canal_overlap <= 1:
+            raise ValueError(f"max_canal_overlap must be in [0, 1], got {max_canal_overlap}")
+        self.max_canal_overlap = float(max_canal_overlap)
         self.axial_step_factor = float(axial_step_factor)
         self.disk_density = float(disk_density)
         self.num_seeds = int(num_seeds)
@@ -408,7 +457,7 @@ class GoldStandardPlanner:
         keys = ("diameter_ratio", "drill_length_mm", "transverse_range_deg", "sagittal_range_deg",
                 "coarse_angle_step_deg", "fine_angle_step_deg", "coarse_lattice_mm", "fine_lattice_mm",
                 "screen_step_mm", "entry_zone_factor",
-                "into_body_mm", "tip_margin_mm", "exit_on_side", "exit_side_margin_mm", "narrowing_ratio", "arch_share", "axial_step_factor", "disk_density",
+                "into_body_mm", "tip_margin_mm", "clearance_mm", "exit_on_side", "exit_side_margin_mm", "narrowing_ratio", "arch_share", "max_canal_overlap", "axial_step_factor", "disk_density",
                 "num_seeds", "num_exact", "num_exact_pw", "pw_refine_rounds", "edt_spacing_mm")
         return {k: getattr(self, k) for k in keys}
 
@@ -527,6 +576,14 @@ class GoldStandardPlanner:
         cum = np.cumsum(area)
         j_arch = int(np.argmax(cum >= self.arch_share * cum[-1]))
         valid[:max(j_first, j_arch)] = False
+        # ... that is a pedicle section (lateral of the canal), narrower than the bone lateral
+        # of the canal somewhere behind it: where the arch's bone over the canal (pars, lamina)
+        # gives way to the pedicle, the section narrows too, but that is the pars' waist.
+        ped, lateral = self._pedicle_sections(prep, side_bone, x, sign)
+        ped = ped[: j_body + 1]
+        lateral = lateral[: j_body + 1] * vox_area
+        behind_lateral = np.concatenate([[0.0], np.maximum.accumulate(lateral)[:-1]])
+        valid &= ped & (behind_lateral >= r * ahead)
         if valid.any():
             cand = np.where(valid, ahead, np.inf)
             j_min = int(np.argmin(cand))
@@ -544,6 +601,12 @@ class GoldStandardPlanner:
             # pedicles, if the grid has one.
             j_small = j_first + int(np.argmin(seg))
             j_c = None if prep.canal_y is None else int(grid.world_to_index([0.0, prep.canal_y, 0.0])[1])
+            runs = self._runs(ped, max(j_first, j_arch), j_body)
+            if j_c is not None and runs and not (j_first <= j_c < j_body and ped[j_c]):
+                # The canal's plane misses the pedicles (it cuts the arch over a long canal
+                # behind a short pedicle, L5): the middle of the pedicle sections nearest the body.
+                a, b = runs[-1]
+                j_c = (a + b) // 2
             arch = 0.0 if j_c is None else float(area[:max(j_c, 0)].sum() / area.sum())
             if j_c is None or not j_first <= j_c < j_body or area[j_c] <= 0 or arch < self.arch_share:
                 canal = ("no spinal canal (no-go between body and arch) to place it beside" if prep.canal_y is None
@@ -583,6 +646,42 @@ class GoldStandardPlanner:
         blob = np.stack([ix, iz], -1) + prep.bone_lo[[0, 2]]
         return PedicleRegion(isthmus_y=y_i, lattice=pts, blob_index=blob, area_mm2=area, area_y=area_y,
                              body_center=prep.body_center, y_range=prep.y_range)
+
+    def _pedicle_sections(self, prep: _Prepared, side_bone: np.ndarray, x: np.ndarray,
+                          sign: int) -> tuple[np.ndarray, np.ndarray]:
+        """Which coronal sections of one side's bone are pedicle, by where the bone lies.
+
+        The pedicle is the bridge between the body and the posterior elements, lateral of the
+        spinal canal at the canal's height; the lamina and pars roof the canal, the body lies in
+        front of it, and both reach the mid-sagittal plane. A section is a pedicle section when
+        none of its bone lies within one voxel of the midline and at most ``max_canal_overlap``
+        of it lies over the canal (closer to the midline than the canal reaches at the same
+        height, ``_Prepared.canal_reach``). Without a canal only the first test applies.
+
+        side_bone: bool[X, Y, Z] the side's bone in the vertebra's box; x: float[X] mm.
+        Returns (pedicle bool[Y], voxels of the section's bone not over the canal int64[Y]).
+        """
+        d = sign * (x - float(prep.anat.midline_x))  # [X] mm toward the side
+        tot = side_bone.sum(axis=(0, 2))
+        touch = side_bone[d <= prep.spacing + 1e-6].any(axis=(0, 2))
+        over_canal = d[:, None] < prep.canal_reach[sign][None, :]  # [X, Z]
+        over = (side_bone & over_canal[:, None, :]).sum(axis=(0, 2))
+        return (tot > 0) & ~touch & (over <= self.max_canal_overlap * np.maximum(tot, 1)), tot - over
+
+    @staticmethod
+    def _runs(mask: np.ndarray, lo: int, hi: int) -> list[tuple[int, int]]:
+        """(first, last) index of each run of True in mask[lo:hi], in order."""
+        out, j = [], lo
+        while j < min(hi, len(mask)):
+            if mask[j]:
+                k = j
+                while k + 1 < min(hi, len(mask)) and mask[k + 1]:
+                    k += 1
+                out.append((j, k))
+                j = k + 1
+            else:
+                j += 1
+        return out
 
     # ------------------------------------------------------------------ search
     def _plan(self, prep: _Prepared, side: str) -> GoldStandard:
@@ -657,17 +756,35 @@ class GoldStandardPlanner:
             raise ValueError(f"{name}: no safe cylinder passes through the pedicle into the body "
                              "under the exact cylinder sampling")
         d = self.diameter_ratio * pw
-        gsc = self._gs_screen(fscr, d, h_screen)
-        # Exact judgement of the best refined axes, plus the PW axis (always feasible for d < PW).
-        order = self._distinct_best(gsc, fp, ft, fa, self.num_exact)
-        cand = [(fp[j], ft[j], fa[j]) for j in order if gsc[j] > 0]
-        cand.append((fp[pw_axis], ft[pw_axis], fa[pw_axis]))
+        if self.clearance_mm > 0:
+            # GS seeds for the wider cylinder of the clearance too (after PW, which stays the
+            # same with or without clearance): their refinements join the GS candidates.
+            g_wide = self._gs_screen(scr, d_est + 2 * self.clearance_mm, h_screen)
+            extra = [j for j in self._seeds(g_wide, p, t_deg, a_deg) if j not in seeds]
+            if extra:
+                ep, et, ea, _ = self._refine_set(extra, p, t_deg, a_deg)
+                escr = self._screen(prep, ep, et, ea, sign, s, i0)
+                fp, ft, fa = torch.cat([fp, ep]), torch.cat([ft, et]), torch.cat([fa, ea])
+                fscr = {k: torch.cat([fscr[k], escr[k]]) for k in fscr}
         best = None
-        for cp, ct, ca in cand:
-            u = _direction(ct.view(1), ca.view(1), sign)[0]
-            res = self._exact_gs(prep, cp, u, d, region, sign)
-            if res is not None and (best is None or res["penetration"] > best["penetration"] + 1e-6):
-                best = res
+        # The GS keeps clearance_mm around the drill (a cylinder of d + 2 clearance must be
+        # safe and contained); a pedicle too narrow for that gets the plain drill's GS.
+        for clearance in dict.fromkeys((self.clearance_mm, 0.0)):
+            gsc = self._gs_screen(fscr, d + 2 * clearance, h_screen)
+            # Exact judgement of the best refined axes, plus the PW axis (feasible for D < PW).
+            order = self._distinct_best(gsc, fp, ft, fa, self.num_exact)
+            cand = [(fp[j], ft[j], fa[j]) for j in order if gsc[j] > 0]
+            cand.append((fp[pw_axis], ft[pw_axis], fa[pw_axis]))
+            for cp, ct, ca in cand:
+                u = _direction(ct.view(1), ca.view(1), sign)[0]
+                res = self._exact_gs(prep, cp, u, d, region, sign, clearance)
+                if res is not None and (best is None or res["penetration"] > best["penetration"] + 1e-6):
+                    best = res
+            if best is not None:
+                if clearance < self.clearance_mm:
+                    warnings.warn(f"{name}: no GS keeps {self.clearance_mm} mm of clearance around the "
+                                  f"d = {d:.2f} mm drill; planned without clearance", stacklevel=2)
+                break
         if best is None:
             raise ValueError(f"{name}: no safe drill of d = {d:.2f} mm found through the pedicle")
         u = best["direction"]
@@ -911,8 +1028,13 @@ class GoldStandardPlanner:
         return bool(is_safe(lab)[0])
 
     def _exact_gs(self, prep: _Prepared, p: torch.Tensor, u: torch.Tensor, d: float,
-                  region: PedicleRegion, region_sign: int) -> dict | None:
-        """Exit, penetration and damage of one axis at diameter d, exact; None if infeasible."""
+                  region: PedicleRegion, region_sign: int, clearance: float = 0.0) -> dict | None:
+        """Exit, penetration and damage of one axis at diameter d, exact; None if infeasible.
+
+        The exit and its safety are decided for the wider cylinder of diameter
+        D = d + 2 * clearance (a clearance of that much around the drill); the drill of diameter
+        d with its tip at that exit must be safe and contained too, and its lengths are reported.
+        """
         h = self._axial_step(prep)
         sp = prep.spacing
         s_b = self._axis_run_start(prep, p, u, h)
@@ -920,15 +1042,17 @@ class GoldStandardPlanner:
             return None
         p = p.to(torch.float64)
         uy = float(u[1])
-        s_c = min(s_b + self.entry_zone_factor * d, 0.0)
+        D = d + 2.0 * clearance
+        s_c = min(s_b + self.entry_zone_factor * D, 0.0)
         s_body = self.into_body_mm / uy
         s_far = (prep.y_range[1] - region.isthmus_y) / uy + 2 * sp
         s_back = (prep.y_range[0] - region.isthmus_y) / uy - 2 * sp
         # One extended cylinder from s_far back to s_back: slice j lies at s_far - j h, so a drill
         # with its tip at slice k is exactly slices k .. k + L/h of it (the l_safe construction).
         ticks = axial_ticks(0.0, s_far - s_back, h)
+        disk_w = disk_pattern(disk_size(D, sp, self.disk_density))
         disk = disk_pattern(disk_size(d, sp, self.disk_density))
-        lab = self._cyl(prep, (p + s_far * u).view(1, 3), u, torch.tensor([0.5 * d]), ticks, disk)[0]
+        lab = self._cyl(prep, (p + s_far * u).view(1, 3), u, torch.tensor([0.5 * D]), ticks, disk_w)[0]
         s_j = s_far - ticks.to(torch.float64)
         allbone = bone_mask(lab).all(dim=-1)
         j_c = int(torch.nonzero(s_j >= s_c - 1e-6)[-1, 0])
@@ -952,11 +1076,15 @@ class GoldStandardPlanner:
         while k + n_back <= k_body:  # pull back only if the shaft behind touches no-go
             kk = k + n_back
             tip = p + float(s_j[kk]) * u
-            dl = self._cyl(prep, tip.view(1, 3), u, torch.tensor([0.5 * d]), ticks_d, disk)
-            if bool(is_safe(dl)[0]):
-                inside = ticks_d <= float(s_j[kk] - s_c) + 1e-6
-                if bool(bone_mask(dl[0, inside]).all()):
+            inside = ticks_d <= float(s_j[kk] - s_c) + 1e-6
+            ok = True
+            for dd, dk in ((D, disk_w), (d, disk)) if clearance > 0 else ((d, disk),):
+                dl = self._cyl(prep, tip.view(1, 3), u, torch.tensor([0.5 * dd]), ticks_d, dk)
+                if not (bool(is_safe(dl)[0]) and bool(bone_mask(dl[0, inside]).all())):
+                    ok = False
                     break
+            if ok:
+                break  # dl is now the drill of diameter d
             n_back += max(1, int(round(1.0 / h)))
         else:
             return None

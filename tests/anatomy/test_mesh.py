@@ -221,10 +221,14 @@ def test_artisynth_gold_standards_are_plausible(artisynth):
 
     insts = [i for va in artisynth if va.level != "L5" for i in plan_instances(va, cache_dir="")]
     assert check_plausible_gs(insts) == []
-    # symmetric meshes: both sides agree
+    # symmetric meshes: both sides agree. The GS is the argmax of the penetration over a flat
+    # optimum (axes 4-5 degrees apart differ by about 1 mm) and the two sides' voxels are not
+    # exact mirror images, so the angle is compared loosely and the penetration closely
+    # (L4 with the 0.5 mm clearance: 24 / 20 degrees, 59.7 / 58.7 mm).
     for a, b in zip(insts[::2], insts[1::2], strict=True):
         assert abs(a.gs.pw_mm - b.gs.pw_mm) <= 1.0
-        assert abs(a.gs.transverse_deg - b.gs.transverse_deg) <= 3.0
+        assert abs(a.gs.transverse_deg - b.gs.transverse_deg) <= 5.0
+        assert abs(a.gs.ideal_penetration_mm - b.gs.ideal_penetration_mm) <= 1.5
 
 
 @pytest.mark.data

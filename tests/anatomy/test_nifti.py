@@ -445,9 +445,6 @@ def test_totalsegmentator_gold_standards_are_plausible(ts_v1):
 
 @pytest.mark.data
 @pytest.mark.slow
-@pytest.mark.xfail(reason="planner defect: its isthmus rule picks the pars/lamina waist of this L5, not the "
-                          "pedicle (docs/real_anatomy.md, known limitations)",
-                   strict=False)
 def test_totalsegmentator_l5_gold_standard_is_plausible(ts_v1):
     from psp.anatomy.planner import plan_instances
 

@@ -12,6 +12,7 @@ The phantom (1 mm voxels unless stated; W frame, midline x = 0):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -306,3 +307,54 @@ def test_angle_convention_roundtrip(t, a, side):
     assert tr == pytest.approx(t, abs=1e-6) and sg == pytest.approx(a, abs=1e-6)
     # left side, pointing toward -x (the midline) = positive convergence
     assert gs_angles(np.array([-math.sin(0.2), math.cos(0.2), 0.0]), "left")[0] == pytest.approx(math.degrees(0.2))
+
+
+def _sections(anat: VertebraAnatomy, side: str = "left", **cfg):
+    """(y float[Y], pedicle bool[Y], share over the canal float[Y]) of a side's coronal sections."""
+    pl = GoldStandardPlanner(cache_dir="", **cfg)
+    prep = planner_mod._Prepared(anat, "cpu")
+    grid, sign = prep.cgrid, (1 if side == "left" else -1)
+    x = grid.origin[0] + grid.spacing * np.arange(grid.shape[0])
+    side_bone = prep.bone & (sign * (x - anat.midline_x) > 0)[:, None, None]
+    ped, lateral = pl._pedicle_sections(prep, side_bone, x, sign)
+    tot = side_bone.sum(axis=(0, 2))
+    y = grid.origin[1] + grid.spacing * np.arange(grid.shape[1])
+    return y, ped, 1.0 - lateral / np.maximum(tot, 1)
+
+
+def test_pedicle_sections_lie_lateral_of_the_canal():
+    # Straight phantom: the lamina (y -18..-10) and the body (y 10..40) reach the midline; the
+    # pedicle between them (bone at x 6..14) lies lateral of the canal (radius 5): pedicle.
+    y, ped, share = _sections(make_phantom())
+    assert ped[(y > -9.5) & (y < 9.5)].all()
+    assert not ped[(y >= -18) & (y <= -10.5)].any() and not ped[(y >= 10.5) & (y <= 40)].any()
+    assert (share[(y > -9.5) & (y < 9.5)] == 0).all()
+    # A pars-like plate of bone over the canal (x 1..7, y -9..-6, |z| <= 3; the canal reaches
+    # x = 5) joined to the pedicle (x 6..14): those sections lie partly over the canal.
+    anat = make_phantom()
+    g = anat.grid
+    xs, ys, zs = (g.origin[k] + g.spacing * np.arange(g.shape[k]) for k in range(3))
+    X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
+    plate = (X >= 1) & (X <= 7) & (Y >= -9) & (Y <= -6) & (np.abs(Z) <= 3)
+    g.labels[plate] = CANCELLOUS
+    y, ped, share = _sections(anat)
+    pars = (y >= -9) & (y <= -6)
+    assert not ped[pars].any() and (share[pars] > 0.25).all()
+    assert ped[(y > -5.5) & (y < 9.5)].all()
+    # only the one side's plate: the right side is unchanged
+    y, ped, _ = _sections(anat, "right")
+    assert ped[(y > -9.5) & (y < 9.5)].all()
+
+
+def test_clearance_keeps_pw_and_leaves_bone_around_the_drill(straight):
+    anat, gs = straight
+    bare = GoldStandardPlanner(cache_dir="", clearance_mm=0.0).plan(anat, "left")
+    g = gs["left"]  # default clearance_mm = 0.5
+    assert g.pw_mm == bare.pw_mm and g.d_mm == bare.d_mm  # PW and d are the drill's
+    # the GS cylinder widened by the clearance on each side is still safe and its tip in bone
+    wide = dataclasses.replace(g, d_mm=g.d_mm + 2 * 0.5)
+    assert bool(is_safe(drill_labels(anat, wide)[0])[0])
+    assert bool(is_safe(drill_labels(anat, g)[0])[0])
+    assert g.ideal_penetration_mm <= bare.ideal_penetration_mm + 1e-6
+    with pytest.raises(ValueError, match="clearance_mm"):
+        GoldStandardPlanner(clearance_mm=-0.1)

@@ -2,8 +2,8 @@
 
 gs_follower knows the anatomy: it aligns with the GS in air and soft tissue and drills to the GS
 exit, holding in a band of depth_margin .. depth_margin + 2 mm (the cancellous step) before it:
-about 96-98 % of the ideal penetration, safe in almost every episode (see the all-humans test
-for the exceptions and why). A random
+about 96-98 % of the ideal penetration, safe in every episode (the GS keeps clearance_mm of
+bone around the drill, see the all-humans test). A random
 walk over 11 actions hardly reaches bone in 200 steps: near-zero penetration.
 """
 
@@ -51,14 +51,16 @@ def test_gs_follower_on_every_synthetic_human():
     res = evaluate_scripted(["gs_follower"], humans, {**ANATOMY, "levels": ["L1", "L2", "L3", "L4", "L5"]},
                             {**ENV, "horizon": 200}, episodes=10, seed=1)
     assert [r["human"] for r in res.summary] == humans
-    # Not always 100 % safe: a GS that passes within about a voxel of no-go (seen on Ella/L4/left
-    # and Fats/L3/left) lets a drill that follows it up to the lateral deadband graze the no-go
-    # after a forward step that l_safe (0.9 mm slices, rotating disk patterns) called safe;
-    # measured at this commit: Fats 9/10, the others 10/10 (experiments/README.md).
+    # 100 % safe on every human since the planner's clearance_mm (0.5 mm of bone kept around the
+    # GS drill): before it, a GS passing within about a voxel of the cortex exit or of no-go (Ella
+    # L4 left, Fats L3 / L4 left) let the follower, which holds the GS up to its lateral deadband
+    # under motion noise, breach in 1-4 % of its episodes (100 episodes each at the CPU preset:
+    # Ella 96, Fats 97, Glenn 99 %; with the clearance 100 % on all five, docs/anatomy.md).
     for row in res.summary:
-        _check_gs_follower(row, min_safe=90.0)
-    pooled = sum(r["safe_rate_pct"] for r in res.summary) / len(res.summary)
-    assert pooled >= 96.0, pooled
+        assert row["safe_rate_pct"] == 100.0, (
+            f"gs_follower is not 100 % safe on {row['human']}: the GS leaves too little clearance "
+            f"for a follower under motion noise (planner clearance_mm), {row}")
+        _check_gs_follower(row)
 
 
 def test_results_round_trip_keeps_the_reference_rows(tmp_path):
