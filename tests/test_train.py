@@ -238,7 +238,7 @@ def test_learns_to_drill_safely_on_an_easy_variant(tmp_path, monkeypatch):
     monkeypatch.setattr(T, "make_env", _aligned_start_env(T.make_env))
     cfg = typed(_compose(
         "+experiment=individual", "human=Duke", "anatomy.levels=[L3]", "anatomy.sides=[left]",
-        "+env.num_envs=32", "env.horizon=100", "env.obs_cell=6.0", "env.obs_center=[20.0,0.0,0.0]",
+        "env.num_envs=32", "env.horizon=100", "env.obs_cell=6.0", "env.obs_center=[20.0,0.0,0.0]",
         "algo.total_frames=98304", "algo.frames_per_batch=2048", "algo.minibatch_size=512",
         "algo.lr=3e-4", "evaluation.episodes=64", "evaluation.num_envs=32", "logger.mode=disabled",
         "logger.progress_bar=false", "checkpoint.every_batches=100",
