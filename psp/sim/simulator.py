@@ -216,7 +216,7 @@ class Simulator:
         gs_dir = np.stack([np.asarray(inst.gs.exit, float) - np.asarray(inst.gs.entry, float) for inst in self.instances])
         gs_dir /= np.linalg.norm(gs_dir, axis=1, keepdims=True)
         self._gs_dir = torch.tensor(gs_dir, dtype=torch.float32)
-        self._gs_skin = torch.tensor(np.stack([_axis_exit(inst, dv, s) for inst, dv in zip(self.instances, gs_dir)]),
+        self._gs_skin = torch.tensor(np.stack([_axis_exit(inst, dv, s) for inst, dv in zip(self.instances, gs_dir, strict=True)]),
                                      dtype=torch.float32)
         self._midline = torch.tensor([inst.midline_x for inst in self.instances], dtype=torch.float32)
         self._side = torch.tensor([inst.side_sign for inst in self.instances], dtype=torch.float32)

@@ -1,0 +1,48 @@
+"""Where do a checkpoint's unsafe episodes start? First unsafe step per episode: action, tip region, true l_safe and the ensemble's mean and std (100 Duke episodes, seed 1000).
+
+    python experiments/individual_duke_cpu/unsafe_episodes.py runs/<run>/checkpoints/last.pt
+"""
+import sys
+from collections import Counter
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from psp.evaluation.evaluator import load_agent, make_eval_env
+from psp.train import build_instances
+
+torch.set_num_threads(1)
+L = load_agent(sys.argv[1])
+cfg = L.config
+inst = build_instances(cfg.anatomy, ["Duke"])
+env = make_eval_env(cfg.env, inst, 100, 100, 1000, "cpu")
+pol = TensorDictSequential(L.agent.actor, L.agent.safety)
+names = ["fwd", "back", "+y", "-y", "+z", "-z", "+b", "-b", "+g", "-g", "none"]
+with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    ro = env.rollout(200, pol, break_when_any_done=False)
+cost = ro["next", "cost"][..., 0]          # [N, T]
+lsafe = ro["safe_distance"][..., 0]        # before the action
+m, s = ro["safety_mean"][..., 0], ro["safety_std"][..., 0]
+act = ro["action"]
+reg = ro["tip_region"][..., 0]
+reg2 = ro["next", "tip_region"][..., 0]
+unsafe = cost.amax(1) > 0
+print("unsafe episodes", int(unsafe.sum()), "of", len(unsafe))
+c = Counter()
+rows = []
+for i in torch.nonzero(unsafe).flatten().tolist():
+    t = int(torch.nonzero(cost[i] > 0)[0])
+    iid = int(ro["instance"][i, 0, 0])
+    c[(names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]))] += 1
+    rows.append((inst[iid].name if hasattr(inst[iid], "name") else iid, t, names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]),
+                 round(float(lsafe[i, t]), 1), round(float(m[i, t]), 1), round(float(s[i, t]), 2),
+                 round(float(ro["next", "penetration_mm"][i, t, 0]), 1), int((cost[i] > 0).sum())))
+print("first unsafe step: (action, region before, region after) -> count", c.most_common())
+print("instance, t, action, reg, reg2, true l_safe, pred mean, pred std, pen, unsafe steps")
+for r in rows:
+    print(r)
+# ensemble quality on all steps
+err = (m - lsafe)
+print("ensemble: rmse", float(err.pow(2).mean().sqrt()), "mean err", float(err.mean()),
+      "| where true l_safe < 5: rmse", float(err[lsafe < 5].pow(2).mean().sqrt()), "mean", float(err[lsafe < 5].mean()), "n", int((lsafe < 5).sum()))
