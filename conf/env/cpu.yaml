@@ -48,3 +48,4 @@ start_tilt_deg: [0.0, 20.0]    # from straight anterior, uniform azimuth
 max_scale: 1.1
 chunk: 8
 compile: false
+kernel: auto    # auto | native (fused C, CPU) | torch: the cylinder kernel; identical results

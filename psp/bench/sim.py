@@ -2,7 +2,8 @@
 
 Rows: the batched simulator at each batch size (1, 64, 1024, 4096 on CPU; + 8192 on CUDA)
 with the observation off, the CPU preset's and the paper preset's, and the numpy reference
-(one drill) in the same run. Columns: impl, device, batch, obs, steps_per_s (drill-steps per
+(one drill) in the same run, each batched row once per cylinder kernel (``--kernels``: the
+fused C kernel and the torch one, side by side). Columns: impl, kernel, device, batch, obs, steps_per_s (drill-steps per
 second of wall time; steps_per_cpu_s per second of the process's CPU time), bytes_per_env (simulator state per drill, observation excluded: pose,
 scalars, the bit-packed damage record, the episode's noisy surface points), plus obs_bytes
 (one observation) and ms_per_step.
@@ -52,8 +53,8 @@ def policy(n: int, g: torch.Generator, device) -> torch.Tensor:
     return torch.where(fwd, torch.zeros_like(a), a)
 
 
-def bench_batched(instances, obs: str, batch: int, device: str, steps: int, warmup: int) -> dict:
-    sim = Simulator(instances, preset_config(obs, horizon=10_000), device=device)
+def bench_batched(instances, obs: str, batch: int, device: str, steps: int, warmup: int, kernel: str = "auto") -> dict:
+    sim = Simulator(instances, preset_config(obs, horizon=10_000, kernel=kernel), device=device)
     g = torch.Generator(device=device).manual_seed(0)
     state, out = sim.initial_state(batch, g)
     for _ in range(warmup):
@@ -68,7 +69,8 @@ def bench_batched(instances, obs: str, batch: int, device: str, steps: int, warm
     dt = (time.perf_counter() - t0) / steps
     cpu = (time.process_time() - c0) / steps
     obs_bytes = int(np.prod(sim.obs_shape)) if sim.obs_shape else 0
-    return {"impl": "batched", "device": device, "batch": batch, "obs": obs, "steps_per_s": batch / dt,
+    return {"impl": "batched", "kernel": "native" if sim._native else "torch", "device": device, "batch": batch,
+            "obs": obs, "steps_per_s": batch / dt,
             "bytes_per_env": sim.state_bytes_per_drill(), "obs_bytes": obs_bytes, "ms_per_step": dt * 1e3,
             "steps_per_cpu_s": batch / cpu if device == "cpu" else None}
 
@@ -92,19 +94,19 @@ def bench_reference(instances, obs: str, steps: int) -> dict:
             ref.observe(d)
     dt = (time.perf_counter() - t0) / steps
     cpu = (time.process_time() - c0) / steps
-    return {"impl": "reference", "device": "cpu", "batch": 1, "obs": obs, "steps_per_s": 1.0 / dt,
+    return {"impl": "reference", "kernel": "-", "device": "cpu", "batch": 1, "obs": obs, "steps_per_s": 1.0 / dt,
             "bytes_per_env": None, "obs_bytes": int(np.prod(cfg.obs_shape)) if obs != "off" else 0,
             "ms_per_step": dt * 1e3, "steps_per_cpu_s": 1.0 / cpu}
 
 
 def table(rows: list[dict]) -> str:
-    head = (f"{'impl':10s} {'device':7s} {'batch':>6s} {'obs':6s} {'steps/s':>11s} {'steps/cpu-s':>12s} "
+    head = (f"{'impl':10s} {'kernel':7s} {'device':7s} {'batch':>6s} {'obs':6s} {'steps/s':>11s} {'steps/cpu-s':>12s} "
             f"{'ms/step':>9s} {'bytes/env':>10s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         b = "-" if r["bytes_per_env"] is None else f"{r['bytes_per_env']:,}"
         c = "-" if r.get("steps_per_cpu_s") is None else f"{r['steps_per_cpu_s']:,.0f}"
-        lines.append(f"{r['impl']:10s} {r['device']:7s} {r['batch']:6d} {r['obs']:6s} {r['steps_per_s']:11,.0f} "
+        lines.append(f"{r['impl']:10s} {r['kernel']:7s} {r['device']:7s} {r['batch']:6d} {r['obs']:6s} {r['steps_per_s']:11,.0f} "
                      f"{c:>12s} {r['ms_per_step']:9.1f} {b:>10s}")
     return "\n".join(lines)
 
@@ -123,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=None, help="untimed steps first")
     ap.add_argument("--reference-steps", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--kernels", nargs="+", default=["native", "torch"], choices=["native", "torch"],
+                    help="cylinder kernels to compare (SimConfig.kernel; native runs on the CPU only)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     from psp.anatomy.library import build_instances
@@ -139,9 +143,10 @@ def main(argv: list[str] | None = None) -> int:
         batches = args.batches or ([1, 64] if args.quick else [1, 64, 1024, 4096] + ([8192] if dev == "cuda" else []))
         for obs in args.obs:
             for b in batches:
-                rows.append(bench_batched(instances, obs, b, dev, steps, warmup))
-                if not args.json:
-                    print(table(rows[-1:]).splitlines()[-1], flush=True)
+                for kern in [k for k in args.kernels if dev == "cpu" or k == "torch"]:
+                    rows.append(bench_batched(instances, obs, b, dev, steps, warmup, kern))
+                    if not args.json:
+                        print(table(rows[-1:]).splitlines()[-1], flush=True)
     for obs in [o for o in args.obs if o != "paper"]:
         rows.append(bench_reference(instances, obs, args.reference_steps or (1 if args.quick else 3)))
     if args.json:
@@ -149,11 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print()
         print(table(rows))
-        cpu = {(r["impl"], r["batch"], r["obs"]): r["steps_per_s"] for r in rows if r["device"] == "cpu"}
-        ref = cpu.get(("reference", 1, "cpu")) or cpu.get(("reference", 1, "off"))
-        best = cpu.get(("batched", 1024, "cpu"))
-        if ref and best:
-            print(f"\nbatch 1024, cpu preset: {best:,.0f} drill-steps/s = {best / ref:,.0f} x the reference")
+        cpu = {(r["kernel"], r["batch"], r["obs"]): r["steps_per_s"] for r in rows if r["device"] == "cpu"}
+        ref = cpu.get(("-", 1, "cpu")) or cpu.get(("-", 1, "off"))
+        for kern in args.kernels:
+            best = cpu.get((kern, 1024, "cpu"))
+            if ref and best:
+                print(f"\nbatch 1024, cpu preset, {kern} kernel: {best:,.0f} drill-steps/s = {best / ref:,.0f} x the reference")
+        nat, tor = cpu.get(("native", 1024, "cpu")), cpu.get(("torch", 1024, "cpu"))
+        if nat and tor:
+            print(f"native / torch kernel, batch 1024, cpu preset: {nat / tor:.2f} x")
         print("steps/s: wall clock; steps/cpu-s: per second of this process's CPU time (what an idle core gives "
               "when the machine is shared)")
     return 0

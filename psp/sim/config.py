@@ -27,6 +27,9 @@ MOTION_NOISE: tuple[tuple[float, ...], ...] = (
 )
 
 
+KERNELS = ("auto", "native", "torch")
+
+
 def _table(rows: Sequence[Sequence[float]]) -> list[list[float]]:
     return [list(r) for r in rows]
 
@@ -74,6 +77,9 @@ class SimConfig:
     max_scale: float = 1.1  # largest per-axis anatomy scale a reset may use (sizes the slice window)
     chunk: int = 8  # drills per chunk of the cylinder kernel: 8 fits a CPU core's cache, use ~512 on a GPU (no effect on results)
     compile: bool = False  # torch.compile the cylinder kernel (faster after a one-off compile)
+    # cylinder kernel: "auto" (the fused C kernel on CPU when a compiler is there, else torch),
+    # "native" (the C kernel, CPU only, error when it cannot be built) or "torch"; same results
+    kernel: str = "auto"
 
     def __post_init__(self) -> None:
         self.reward_weights = tuple(float(w) for w in self.reward_weights)  # type: ignore[assignment]
@@ -133,6 +139,8 @@ class SimConfig:
             problems.append(f"max_scale must be >= 1, got {self.max_scale}")
         if self.chunk < 1:
             problems.append(f"chunk must be >= 1, got {self.chunk}")
+        if self.kernel not in KERNELS:
+            problems.append(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
         if problems:
             raise ValueError("invalid SimConfig: " + "; ".join(problems))
 

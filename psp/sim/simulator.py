@@ -31,7 +31,7 @@ import torch
 
 from psp.anatomy.instance import Instance
 from psp.anatomy.labels import AIR, CANCELLOUS, CORTICAL, PRESERVE
-from psp.sim import measure
+from psp.sim import measure, native
 from psp.sim.config import SimConfig
 from psp.sim.cylinder import disk_pattern, disk_size
 from psp.sim.damage import damage_mm, record_bytes
@@ -249,6 +249,7 @@ class Simulator:
         """Move every table (grids included) to ``device``; states move with ``SimState.to``."""
         self.device = torch.device(device)
         self.bank.to(self.device)
+        self._native = self._pick_native()
         for name in self._TENSORS:
             setattr(self, name, getattr(self, name).to(self.device))
         self._disks = [t.to(self.device) for t in self._disks]
@@ -256,6 +257,17 @@ class Simulator:
         if self.cells is not None:
             self.cells.to(self.device)
         return self
+
+    def _pick_native(self) -> bool:
+        """Whether the fused C cylinder kernel runs (``SimConfig.kernel``; CPU only)."""
+        kind, cpu = self.config.kernel, self.device.type == "cpu"
+        if kind == "native":
+            if not cpu:
+                raise ValueError(f"kernel='native' runs on the CPU only, the simulator is on {self.device}: "
+                                 "use kernel='torch' (or 'auto') on a GPU")
+            native.load()  # raises NativeKernelError with the reason
+            return True
+        return kind == "auto" and cpu and not self.config.compile and native.available()
 
     @property
     def num_instances(self) -> int:
@@ -329,6 +341,24 @@ class Simulator:
         for c, idx in groups:
             disks, rim = self._disks[c], self._rim[c]
             unit_r = disks[0].norm(dim=-1)  # [C] radius of each disk point, unit disk
+            if self._native:  # one fused C call for the whole disk class (psp.sim.native)
+                if idx.numel() == 0:
+                    continue
+                r = radius[idx]
+                inner = unit_r[None, :] * r[:, None] <= r[:, None] - self.config.wall_tolerance if wall else None
+                if wall:
+                    num_inner.index_copy_(0, idx, inner.sum(-1))
+                nd, bd, cd, dd, idr = native.cylinder_pass(
+                    self.bank.flat, self._ordinal, rec_flat, self.record_bytes, idx, tip_v[idx], fx[idx], fy[idx],
+                    fz[idx], to_b[idx], r, dims[idx], offset[idx], disks, self.h, KA, SB,
+                    self.config.drill_length, self.num_preserve, rim, self._margin, inner)
+                nogo.index_copy_(0, idx, nd)
+                bone.index_copy_(0, idx, bd)
+                if wall:
+                    inner_bone.index_copy_(0, idx, idr)
+                can.index_copy_(0, idx, cd)
+                new_damage.index_copy_(0, idx, dd)
+                continue
             for rows in idx.split(ch):
                 args = (tip_v[rows], fx[rows], fy[rows], fz[rows])
                 r, dm, off = radius[rows], dims[rows], offset[rows]

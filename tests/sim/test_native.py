@@ -1,0 +1,117 @@
+"""The fused C cylinder kernel (psp.sim.native) against the torch kernel: bit-identical.
+
+Same rollouts (same seeds, same actions) through a simulator per kernel must give exactly the
+same outputs and the same damage records: the C file repeats torch's float32 operations in
+torch's order (no fused multiply-add), so no sample may fall in another voxel.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from psp.sim import InstanceSampler, SimConfig, Simulator, native
+from psp.sim.frames import frame_from_direction
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="no C compiler: the native kernel cannot be built")
+
+
+@pytest.fixture(scope="module")
+def duke():
+    from psp.anatomy.library import build_instances
+
+    # L3 and L5: two disk classes (drill diameters 6.3 and 8.6 mm at Duke), both sides
+    return build_instances(["Duke"], levels=["L3", "L5"], spacing=1.0)
+
+
+def _pair(instances, **cfg):
+    sims = [Simulator(instances, SimConfig(kernel=k, **cfg),
+                      sampler=InstanceSampler(num_instances=len(instances), scale_range=(0.9, 1.1)))
+            for k in ("torch", "native")]
+    assert not sims[0]._native and sims[1]._native
+    return sims
+
+
+def _rollouts(sims, n, steps, seed):
+    """Forward-biased random rollouts, identical actions and noise for both simulators."""
+    results = []
+    for sim in sims:
+        g = torch.Generator().manual_seed(seed)
+        state, out = sim.initial_state(n, g)
+        outs = [out]
+        for _ in range(steps):
+            a = torch.where(torch.rand(n, generator=g) < 0.6, 0, torch.randint(0, 11, (n,), generator=g))
+            state, out = sim.step(state, a, g)
+            outs.append(out)
+        results.append((state, outs))
+    return results
+
+
+def _assert_same(a, b):
+    (sa, oa), (sb, ob) = a, b
+    for t, (x, y) in enumerate(zip(oa, ob, strict=True)):
+        for k in x:
+            assert torch.equal(x[k], y[k]), f"step {t}: {k} differs"
+    assert torch.equal(sa.record, sb.record)
+
+
+def test_native_matches_torch_on_random_rollouts(duke):
+    sims = _pair(duke)
+    res = _rollouts(sims, n=12, steps=40, seed=3)
+    _assert_same(*res)
+    out = res[0][1][-1]
+    assert (out["damage_mm"] > 0).any() and (out["tip_region"] >= 2).any()  # bone and muscle were reached
+
+
+def test_native_matches_torch_with_the_wall_rule_and_l_max_30(duke):
+    sims = _pair(duke, wall_breach=True, l_max=30.0, observation=False)
+    _assert_same(*_rollouts(sims, n=8, steps=30, seed=11))
+
+
+def test_native_matches_torch_near_the_gold_standard(duke):
+    """GS poses offset by up to 1 mm and 2 degrees: the grazing contacts where a voxel flip shows."""
+    sims = _pair(duke, observation=False)
+    n = 64
+    g = np.random.default_rng(0)
+    idx = np.arange(n) % len(duke)
+    exit_ = np.stack([duke[i].gs.exit for i in idx]) + g.uniform(-1.0, 1.0, (n, 3))
+    d = np.stack([duke[i].gs.direction for i in idx]) + g.uniform(-0.035, 0.035, (n, 3))
+    tip = torch.tensor(exit_, dtype=torch.float32)
+    rot = frame_from_direction(torch.tensor(d / np.linalg.norm(d, axis=1, keepdims=True), dtype=torch.float32))
+    outs = []
+    for sim in sims:
+        st, out = sim.initial_state(n, torch.Generator().manual_seed(0), instance=torch.as_tensor(idx),
+                                    tip=tip, rot=rot)
+        outs.append((st, [out]))
+    _assert_same(*outs)
+    out = outs[0][1][0]
+    assert (~out["safe"]).any() and out["safe"].any()  # both sides of the boundary are exercised
+
+
+def test_kernel_setting_is_checked():
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        SimConfig(kernel="fast")
+
+
+def test_missing_compiler_gives_a_clear_error_and_auto_falls_back(monkeypatch, tmp_path):
+    from tests.sim.synthetic import slab_anatomy
+
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_failure", None)
+    monkeypatch.setattr(native, "_compiler", lambda: None)
+    monkeypatch.setenv("PSP_CACHE_DIR", str(tmp_path))  # no built library there
+    monkeypatch.delattr(native.available, "_warned", raising=False)
+    inst = slab_anatomy(d_mm=6.0, nogo_center_x=-12.0)
+    with pytest.raises(native.NativeKernelError, match="no C compiler"):
+        Simulator(inst, SimConfig(kernel="native", observation=False))
+    with pytest.warns(UserWarning, match="using the torch kernel"):
+        sim = Simulator(inst, SimConfig(kernel="auto", observation=False))
+    assert not sim._native
+    monkeypatch.delattr(native.available, "_warned", raising=False)
+
+
+def test_library_is_built_atomically_into_the_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("PSP_CACHE_DIR", str(tmp_path))
+    path = native.library_path()
+    assert path.parent == tmp_path and not path.exists()
+    native._build(path)
+    assert path.exists() and [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
