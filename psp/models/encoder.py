@@ -105,6 +105,10 @@ class GridEncoder(nn.Module):
         self.conv_out_shape = tuple(conv_out.shape[1:])
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(conv_out.numel(), feature_dim), act())
         self.feature_dim = int(feature_dim)
+        #: run the conv stack as patch matmuls (``_patch_forward``) when every layer's kernel equals its
+        #: stride with no padding: the same function of the same parameters, several times faster on
+        #: CPU than Conv3d (whose backward dominated a PPO update). Tests set it False to compare.
+        self.patchify = all(k == s and p == 0 for k, s, p in zip(kernels, strides_, paddings_, strict=True))
 
     def _in_channels(self) -> int:
         if self.encoding == "onehot":
@@ -131,8 +135,38 @@ class GridEncoder(nn.Module):
                 f"grid_shape {self.grid_shape}; build the model from the env's observation spec"
             )
         batch = obs.shape[:-3]
-        x = self.channels_of(obs.reshape(-1, *self.grid_shape))
-        return self.fc(self.conv(x)).reshape(*batch, self.feature_dim)
+        obs = obs.reshape(-1, *self.grid_shape)
+        if self.patchify and torch.is_grad_enabled():
+            x = self._patch_forward(obs)
+        else:  # without autograd Conv3d's forward is the faster one (no backward to pay for)
+            x = self.conv(self.channels_of(obs))
+        return self.fc(x).reshape(*batch, self.feature_dim)
+
+    def _patch_forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The conv stack for kernel = stride, padding 0, as one matmul per layer (uint8[B, X, Y, Z] in).
+
+        Such a Conv3d tiles the grid into disjoint k^3 patches (cells beyond the last whole patch
+        are dropped, as Conv3d does) and applies the same affine map to each: with the patch's
+        values flattened in the weight's (in_channel, kx, ky, kz) order, out = W.view(out, -1) @
+        patch + b. Runs channels-last, [B, X, Y, Z, C], and returns Conv3d's layout
+        float[B, C, X', Y', Z'] so ``fc`` is unchanged. Its backward is a matmul, where Conv3d's
+        CPU backward cost about 4x its forward. The "value" encoding shuffles the uint8 grid
+        before the float conversion (a quarter of the bytes to move).
+        """
+        if self.encoding == "value":
+            x = obs.unsqueeze(-1)
+        else:
+            x = self.channels_of(obs).permute(0, 2, 3, 4, 1)
+        mods = list(self.conv)
+        for conv, act in zip(mods[::2], mods[1::2], strict=True):
+            kx, ky, kz = conv.kernel_size
+            b, nx, ny, nz, c = x.shape
+            mx, my, mz = nx // kx, ny // ky, nz // kz
+            x = x[:, : mx * kx, : my * ky, : mz * kz]
+            x = x.reshape(b, mx, kx, my, ky, mz, kz, c).permute(0, 1, 3, 5, 7, 2, 4, 6)
+            x = x.reshape(b, mx, my, mz, c * kx * ky * kz).to(conv.weight.dtype)
+            x = act(nn.functional.linear(x, conv.weight.reshape(conv.out_channels, -1), conv.bias))
+        return x.permute(0, 4, 1, 2, 3)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str, out_std: float) -> nn.Sequential:

@@ -69,3 +69,27 @@ def test_mlp_last_layer_gain():
     # orthogonal init with gain g: rows are orthogonal with norm g (11 <= 16 rows)
     gram = last.weight @ last.weight.T
     assert torch.allclose(gram, 0.01**2 * torch.eye(11), atol=1e-7)
+
+
+@pytest.mark.parametrize("encoding", ["value", "onehot", "embedding"])
+def test_patch_path_is_the_conv_stack(encoding):
+    """kernel = stride, no padding: the patch-matmul path gives Conv3d's features and gradients
+    (grid 18 x 16 x 9 is not a multiple of the patches: the remainder is dropped, as Conv3d does)."""
+    torch.manual_seed(0)
+    enc = GridEncoder((18, 16, 9), channels=(4, 6), kernel_sizes=(4, 2), strides=(4, 2), paddings=0,
+                      encoding=encoding)
+    assert enc.patchify
+    obs = torch.randint(0, 3, (5, 18, 16, 9), dtype=torch.uint8)
+    outs, grads = [], []
+    for patch in (False, True):
+        enc.patchify = patch
+        enc.zero_grad()
+        y = enc(obs)
+        (y * torch.linspace(-1, 1, y.shape[-1])).sum().backward()
+        outs.append(y.detach())
+        grads.append([p.grad.clone() for p in enc.parameters()])
+    torch.testing.assert_close(outs[1], outs[0], rtol=1e-5, atol=1e-6)
+    for g1, g0 in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
+    # overlapping kernels keep Conv3d
+    assert not GridEncoder((16, 16, 8), channels=(4,), kernel_sizes=3, strides=2, paddings=1).patchify
