@@ -49,3 +49,4 @@ max_scale: 1.1
 chunk: 8
 compile: false
 kernel: auto    # auto | native (fused C, CPU) | torch: the cylinder kernel; identical results
+kernel_threads: 0   # native kernel threads; 0 = torch.get_num_threads() (the run's num_threads)

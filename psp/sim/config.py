@@ -80,6 +80,9 @@ class SimConfig:
     # cylinder kernel: "auto" (the fused C kernel on CPU when a compiler is there, else torch),
     # "native" (the C kernel, CPU only, error when it cannot be built) or "torch"; same results
     kernel: str = "auto"
+    # threads of the native kernel (drills split in blocks; results do not depend on it);
+    # 0 = torch.get_num_threads() at each step, so the process's thread setting applies
+    kernel_threads: int = 0
 
     def __post_init__(self) -> None:
         self.reward_weights = tuple(float(w) for w in self.reward_weights)  # type: ignore[assignment]
@@ -139,6 +142,8 @@ class SimConfig:
             problems.append(f"max_scale must be >= 1, got {self.max_scale}")
         if self.chunk < 1:
             problems.append(f"chunk must be >= 1, got {self.chunk}")
+        if self.kernel_threads < 0:
+            problems.append(f"kernel_threads must be >= 0 (0 = torch's thread count), got {self.kernel_threads}")
         if self.kernel not in KERNELS:
             problems.append(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
         if problems:

@@ -32,9 +32,9 @@ import torch
 from psp.anatomy.labels import CANCELLOUS, CORTICAL, NOGO, PRESERVE
 
 _SOURCE = Path(__file__).with_name("native_kernel.c")
-_FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared", "-std=c99",
+_FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared", "-std=c99", "-pthread",
           f"-DL_CORTICAL={CORTICAL}", f"-DL_CANCELLOUS={CANCELLOUS}", f"-DL_NOGO={NOGO}", f"-DL_PRESERVE={PRESERVE}"]
-_ABI = 1
+_ABI = 2
 _lib: ctypes.CDLL | None = None
 _failure: str | None = None
 
@@ -125,13 +125,14 @@ def cylinder_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tenso
                   rows: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
                   to_b: torch.Tensor, radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor,
                   disks: torch.Tensor, h: float, num_ahead: int, num_back: int, drill_length: float,
-                  num_preserve: int, rim: int, margin: float, inner: torch.Tensor | None, damage: bool = True
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+                  num_preserve: int, rim: int, margin: float, inner: torch.Tensor | None, damage: bool = True,
+                  threads: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """``ahead_pass`` over slices -num_ahead..-1 and ``drill_pass`` over 0..num_back-1 in one call.
 
     Args as in ``psp.sim.kernel.drill_pass`` (record: uint8[N_all * bytes_per] flat, updated in
     place; num_ahead = KA and num_back = SB are multiples of P = disks.shape[0]), for the n drills
-    of one disk class at once.
+    of one disk class at once, split over ``threads`` threads by blocks of drills (the results do
+    not depend on it: each drill writes only its own outputs and record row).
     Returns:
         nogo, bone int32[n, KA + SB]; cancellous int32[n, SB]; new damage int64[n]; inner bone
         int32[n, KA + SB] (None without ``inner``).
@@ -159,5 +160,5 @@ def cylinder_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tenso
         ctypes.c_int64(num_back), ctypes.c_double(drill_length), ctypes.c_int64(num_preserve),
         ctypes.c_int64(rim), ctypes.c_double(margin), _ptr(inner_u8, torch.uint8), ctypes.c_int32(int(damage)),
         _ptr(nogo, torch.int32), _ptr(bone, torch.int32), _ptr(can, torch.int32), _ptr(new, i64),
-        _ptr(ib, torch.int32))
+        _ptr(ib, torch.int32), ctypes.c_int32(int(threads)))
     return nogo, bone, can, new, ib

@@ -15,9 +15,11 @@
  *
  * One pass reads each sample's coordinates from registers and touches memory three times (the
  * label, and for preserve samples the ordinal and the record byte), where the eager torch
- * path makes about 30 tensor passes (docs/simulator.md, "Performance").
+ * path makes about 30 tensor passes (docs/simulator.md, "Performance"). Drills are independent,
+ * so a call may split them over threads (pthreads, blocks of drills) with identical results.
  */
 #include <math.h>
+#include <pthread.h>
 #include <stdint.h>
 
 /* label values: passed by psp/sim/native.py from psp.anatomy.labels (-DL_CORTICAL=... etc.) */
@@ -25,18 +27,31 @@
 #error "build through psp.sim.native, which defines the label values"
 #endif
 
-int psp_native_abi(void) { return 1; }
+int psp_native_abi(void) { return 2; }
 
-void psp_cylinder(const uint8_t *flat, const int32_t *ordinal, uint8_t *record, int64_t bytes_per,
-                  int64_t n, const int64_t *rows, const float *tip_v, const float *fx, const float *fy,
-                  const float *fz, const float *to_b, const float *radius, const int64_t *dims,
-                  const int64_t *offset, const float *disks, int64_t P, int64_t C, double h, int64_t KA,
-                  int64_t SB, double drill_length, int64_t num_preserve, int64_t rim, double margin,
-                  const uint8_t *inner, int32_t damage, int32_t *nogo, int32_t *bone, int32_t *can,
-                  int64_t *new_damage, int32_t *inner_bone) {
+/* Everything one call needs; drills [lo, hi) of it are independent (own outputs, own record row). */
+typedef struct {
+    const uint8_t *flat; const int32_t *ordinal; uint8_t *record; int64_t bytes_per;
+    const int64_t *rows; const float *tip_v, *fx, *fy, *fz, *to_b, *radius;
+    const int64_t *dims, *offset; const float *disks; int64_t P, C; double h; int64_t KA, SB;
+    double drill_length; int64_t num_preserve, rim; double margin; const uint8_t *inner; int32_t damage;
+    int32_t *nogo, *bone, *can; int64_t *new_damage; int32_t *inner_bone;
+    int64_t lo, hi;
+} job_t;
+
+static void drill_range(const job_t *q) {
+    const uint8_t *flat = q->flat; const int32_t *ordinal = q->ordinal; uint8_t *record = q->record;
+    const int64_t bytes_per = q->bytes_per, P = q->P, C = q->C, KA = q->KA, SB = q->SB, rim = q->rim;
+    const int64_t num_preserve = q->num_preserve;
+    const int64_t *rows = q->rows, *dims = q->dims, *offset = q->offset;
+    const float *tip_v = q->tip_v, *fx = q->fx, *fy = q->fy, *fz = q->fz, *to_b = q->to_b, *radius = q->radius;
+    const float *disks = q->disks; const uint8_t *inner = q->inner; const int32_t damage = q->damage;
+    const double h = q->h, drill_length = q->drill_length, margin = q->margin;
+    int32_t *nogo = q->nogo, *bone = q->bone, *can = q->can, *inner_bone = q->inner_bone;
+    int64_t *new_damage = q->new_damage;
     const float hf = (float)h;
     const int64_t J = KA + SB;
-    for (int64_t d = 0; d < n; ++d) {
+    for (int64_t d = q->lo; d < q->hi; ++d) {
         const float *tv = tip_v + 3 * d, *ex = fx + 3 * d, *ey = fy + 3 * d, *ez = fz + 3 * d;
         const float *tb = to_b + 9 * d; /* row-major [3][3]: tb[3 * b + a] = to_b[b][a] */
         const float r = radius[d], r2 = r * r;
@@ -118,4 +133,45 @@ void psp_cylinder(const uint8_t *flat, const int32_t *ordinal, uint8_t *record, 
         }
         new_damage[d] = fresh;
     }
+}
+
+static void *drill_worker(void *q) {
+    drill_range((const job_t *)q);
+    return 0;
+}
+
+#define MAX_THREADS 64
+
+void psp_cylinder(const uint8_t *flat, const int32_t *ordinal, uint8_t *record, int64_t bytes_per,
+                  int64_t n, const int64_t *rows, const float *tip_v, const float *fx, const float *fy,
+                  const float *fz, const float *to_b, const float *radius, const int64_t *dims,
+                  const int64_t *offset, const float *disks, int64_t P, int64_t C, double h, int64_t KA,
+                  int64_t SB, double drill_length, int64_t num_preserve, int64_t rim, double margin,
+                  const uint8_t *inner, int32_t damage, int32_t *nogo, int32_t *bone, int32_t *can,
+                  int64_t *new_damage, int32_t *inner_bone, int32_t threads) {
+    const job_t base = {flat, ordinal, record, bytes_per, rows, tip_v, fx, fy, fz, to_b, radius, dims, offset,
+                        disks, P, C, h, KA, SB, drill_length, num_preserve, rim, margin, inner, damage,
+                        nogo, bone, can, new_damage, inner_bone, 0, n};
+    int64_t t = threads < 1 ? 1 : threads;
+    if (t > n) t = n;
+    if (t > MAX_THREADS) t = MAX_THREADS;
+    if (t <= 1) {
+        drill_range(&base);
+        return;
+    }
+    /* contiguous blocks of drills, the last one on the calling thread; a thread that cannot be
+     * started leaves its block to the caller, so the result never depends on the threads */
+    job_t jobs[MAX_THREADS];
+    pthread_t tid[MAX_THREADS];
+    int started[MAX_THREADS];
+    for (int64_t i = 0; i < t; ++i) {
+        jobs[i] = base;
+        jobs[i].lo = n * i / t;
+        jobs[i].hi = n * (i + 1) / t;
+        started[i] = i + 1 < t && pthread_create(&tid[i], 0, drill_worker, &jobs[i]) == 0;
+    }
+    for (int64_t i = 0; i < t; ++i)
+        if (!started[i]) drill_range(&jobs[i]);
+    for (int64_t i = 0; i + 1 < t; ++i)
+        if (started[i]) pthread_join(tid[i], 0);
 }

@@ -351,7 +351,8 @@ class Simulator:
                 nd, bd, cd, dd, idr = native.cylinder_pass(
                     self.bank.flat, self._ordinal, rec_flat, self.record_bytes, idx, tip_v[idx], fx[idx], fy[idx],
                     fz[idx], to_b[idx], r, dims[idx], offset[idx], disks, self.h, KA, SB,
-                    self.config.drill_length, self.num_preserve, rim, self._margin, inner)
+                    self.config.drill_length, self.num_preserve, rim, self._margin, inner,
+                    threads=self.config.kernel_threads or torch.get_num_threads())
                 nogo.index_copy_(0, idx, nd)
                 bone.index_copy_(0, idx, bd)
                 if wall:

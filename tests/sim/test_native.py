@@ -115,3 +115,11 @@ def test_library_is_built_atomically_into_the_cache(monkeypatch, tmp_path):
     assert path.parent == tmp_path and not path.exists()
     native._build(path)
     assert path.exists() and [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
+
+
+def test_threads_do_not_change_the_results(duke):
+    """kernel_threads splits the drills over pthreads: the same outputs and records as one thread."""
+    sims = [Simulator(duke, SimConfig(kernel="native", kernel_threads=t, observation=False)) for t in (1, 3)]
+    _assert_same(*_rollouts(sims, n=10, steps=20, seed=5))
+    with pytest.raises(ValueError, match="kernel_threads"):
+        SimConfig(kernel_threads=-1)
