@@ -69,7 +69,7 @@ def bench_batched(instances, obs: str, batch: int, device: str, steps: int, warm
     dt = (time.perf_counter() - t0) / steps
     cpu = (time.process_time() - c0) / steps
     obs_bytes = int(np.prod(sim.obs_shape)) if sim.obs_shape else 0
-    return {"impl": "batched", "kernel": "native" if sim._native else "torch", "device": device, "batch": batch,
+    return {"impl": "batched", "kernel": sim.kernel, "device": device, "batch": batch,
             "obs": obs, "steps_per_s": batch / dt,
             "bytes_per_env": sim.state_bytes_per_drill(), "obs_bytes": obs_bytes, "ms_per_step": dt * 1e3,
             "steps_per_cpu_s": batch / cpu if device == "cpu" else None}

@@ -34,7 +34,6 @@ from psp.anatomy.labels import CANCELLOUS, CORTICAL, NOGO, PRESERVE
 _SOURCE = Path(__file__).with_name("native_kernel.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared", "-std=c99", "-pthread",
           f"-DL_CORTICAL={CORTICAL}", f"-DL_CANCELLOUS={CANCELLOUS}", f"-DL_NOGO={NOGO}", f"-DL_PRESERVE={PRESERVE}"]
-_ABI = 2
 _lib: ctypes.CDLL | None = None
 _failure: str | None = None
 
@@ -90,9 +89,7 @@ def load() -> ctypes.CDLL:
         path = library_path()
         if not path.exists():
             _build(path)
-        lib = ctypes.CDLL(str(path))
-        if lib.psp_native_abi() != _ABI:
-            raise NativeKernelError(f"{path} has ABI {lib.psp_native_abi()}, expected {_ABI}: delete it to rebuild")
+        lib = ctypes.CDLL(str(path))  # its name hashes the source and flags: never a stale build
         lib.psp_cylinder.restype = None
     except (NativeKernelError, OSError) as e:
         _failure = str(e)

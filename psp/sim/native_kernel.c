@@ -27,8 +27,6 @@
 #error "build through psp.sim.native, which defines the label values"
 #endif
 
-int psp_native_abi(void) { return 2; }
-
 /* Everything one call needs; drills [lo, hi) of it are independent (own outputs, own record row). */
 typedef struct {
     const uint8_t *flat; const int32_t *ordinal; uint8_t *record; int64_t bytes_per;

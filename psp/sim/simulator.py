@@ -270,6 +270,11 @@ class Simulator:
         return kind == "auto" and cpu and not self.config.compile and native.available()
 
     @property
+    def kernel(self) -> str:
+        """The cylinder kernel in use: "native" or "torch" (``SimConfig.kernel`` resolved)."""
+        return "native" if self._native else "torch"
+
+    @property
     def num_instances(self) -> int:
         return len(self.instances)
 
@@ -334,48 +339,41 @@ class Simulator:
         can = torch.zeros(n, SB, dtype=torch.int32, device=dev)
         new_damage = torch.zeros(n, dtype=torch.int64, device=dev)
         ch = self.config.chunk
-        need = ch * (self.num_preserve + 1)
-        if self._scratch.numel() < need:
-            self._scratch = torch.full((need,), SCRATCH_FILL, dtype=torch.int32, device=dev)
+        if not self._native:  # the torch kernel's one-winner-per-voxel scratch row (the C kernel needs none)
+            need = ch * (self.num_preserve + 1)
+            if self._scratch.numel() < need:
+                self._scratch = torch.full((need,), SCRATCH_FILL, dtype=torch.int32, device=dev)
         rec_flat = record.view(-1)
         for c, idx in groups:
+            if idx.numel() == 0:
+                continue
             disks, rim = self._disks[c], self._rim[c]
             unit_r = disks[0].norm(dim=-1)  # [C] radius of each disk point, unit disk
-            if self._native:  # one fused C call for the whole disk class (psp.sim.native)
-                if idx.numel() == 0:
-                    continue
-                r = radius[idx]
-                inner = unit_r[None, :] * r[:, None] <= r[:, None] - self.config.wall_tolerance if wall else None
-                if wall:
-                    num_inner.index_copy_(0, idx, inner.sum(-1))
-                nd, bd, cd, dd, idr = native.cylinder_pass(
-                    self.bank.flat, self._ordinal, rec_flat, self.record_bytes, idx, tip_v[idx], fx[idx], fy[idx],
-                    fz[idx], to_b[idx], r, dims[idx], offset[idx], disks, self.h, KA, SB,
-                    self.config.drill_length, self.num_preserve, rim, self._margin, inner,
-                    threads=self.config.kernel_threads or torch.get_num_threads())
-                nogo.index_copy_(0, idx, nd)
-                bone.index_copy_(0, idx, bd)
-                if wall:
-                    inner_bone.index_copy_(0, idx, idr)
-                can.index_copy_(0, idx, cd)
-                new_damage.index_copy_(0, idx, dd)
-                continue
-            for rows in idx.split(ch):
+            # the C kernel takes a whole disk class in one call; the torch kernel goes by chunks
+            for rows in ([idx] if self._native else idx.split(ch)):
                 args = (tip_v[rows], fx[rows], fy[rows], fz[rows])
                 r, dm, off = radius[rows], dims[rows], offset[rows]
                 inner = None
                 if wall:  # points at least wall_tolerance inside the wall
                     inner = unit_r[None, :] * r[:, None] <= r[:, None] - self.config.wall_tolerance
                     num_inner.index_copy_(0, rows, inner.sum(-1))
-                na, ba, ia = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA, inner)
-                nd, bd, cd, dd, idr = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch, rows,
-                                                     *args, to_b[rows], r, dm, off, disks, self.h, SB,
-                                                     self.config.drill_length, self.num_preserve, rim,
-                                                     self._margin, inner)
-                nogo.index_copy_(0, rows, torch.cat([na, nd], dim=1))
-                bone.index_copy_(0, rows, torch.cat([ba, bd], dim=1))
+                if self._native:
+                    nk, bk, cd, dd, ik = native.cylinder_pass(
+                        self.bank.flat, self._ordinal, rec_flat, self.record_bytes, rows, *args, to_b[rows], r, dm,
+                        off, disks, self.h, KA, SB, self.config.drill_length, self.num_preserve, rim, self._margin,
+                        inner, threads=self.config.kernel_threads or torch.get_num_threads())
+                else:
+                    na, ba, ia = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA, inner)
+                    nd, bd, cd, dd, idr = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch,
+                                                         rows, *args, to_b[rows], r, dm, off, disks, self.h, SB,
+                                                         self.config.drill_length, self.num_preserve, rim,
+                                                         self._margin, inner)
+                    nk, bk = torch.cat([na, nd], dim=1), torch.cat([ba, bd], dim=1)
+                    ik = torch.cat([ia, idr], dim=1) if wall else None
+                nogo.index_copy_(0, rows, nk)
+                bone.index_copy_(0, rows, bk)
                 if wall:
-                    inner_bone.index_copy_(0, rows, torch.cat([ia, idr], dim=1))
+                    inner_bone.index_copy_(0, rows, ik)
                 can.index_copy_(0, rows, cd)
                 new_damage.index_copy_(0, rows, dd)
         K, S = self.num_ahead, self.num_back
