@@ -130,6 +130,25 @@ def forward_steps(cfg: DictConfig) -> list[float] | None:
     return [float(row[0]) for row in table]
 
 
+# --- minibatches ----------------------------------------------------------------------------
+
+
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x[idx] along dim 0; rows of whole 8-byte words are moved as int64 (uint8 grids: 12x faster
+    than advanced indexing, which copies them byte by byte)."""
+    row_bytes = x[0].numel() * x.element_size() if x.dim() > 1 else 0
+    if (row_bytes and row_bytes % 8 == 0 and x.element_size() < 8 and x.is_contiguous()
+            and (x.storage_offset() * x.element_size()) % 8 == 0):
+        words = x.reshape(x.shape[0], -1).view(torch.int64)
+        return words.index_select(0, idx).view(x.dtype).reshape(idx.shape[0], *x.shape[1:])
+    return x.index_select(0, idx)
+
+
+def take_rows(td: TensorDictBase, idx: torch.Tensor) -> TensorDictBase:
+    """``td[idx]`` for a flat TensorDict [N] and int64 indices [M] -> [M]."""
+    return td.apply(lambda x: _take(x, idx), batch_size=[idx.shape[0]])
+
+
 # --- episodes -------------------------------------------------------------------------------
 
 
@@ -482,7 +501,7 @@ class Trainer:
         warmup = self.frames < a.actor_warmup_frames
         for _ in range(a.ppo_epochs):
             for idx in torch.randperm(n, device=self.device).split(mb):
-                out = self.loss(flat[idx])
+                out = self.loss(take_rows(flat, idx))
                 if warmup:  # critic only: the actor's policy stays the exploring prior
                     total = out["loss_critic"]
                 else:
@@ -498,7 +517,7 @@ class Trainer:
         filt = self.agent.filter
         for _ in range(s.epochs):
             for idx in torch.randperm(n, device=self.device).split(mb):
-                sub = flat[idx]
+                sub = take_rows(flat, idx)
                 out = self.safety_loss(sub)
                 self.safety_optim.zero_grad(set_to_none=True)
                 out["loss_safety"].backward()

@@ -7,6 +7,7 @@ learned embedding of all three), runs a Conv3d stack and one fully connected lay
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -138,35 +139,94 @@ class GridEncoder(nn.Module):
         obs = obs.reshape(-1, *self.grid_shape)
         if self.patchify and torch.is_grad_enabled():
             x = self._patch_forward(obs)
-        else:  # without autograd Conv3d's forward is the faster one (no backward to pay for)
+        else:  # Conv3d: as fast at a rollout step's batch, and GAE's vmap over the batch needs it
             x = self.conv(self.channels_of(obs))
         return self.fc(x).reshape(*batch, self.feature_dim)
 
     def _patch_forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The conv stack for kernel = stride, padding 0, as one matmul per layer (uint8[B, X, Y, Z] in).
 
-        Such a Conv3d tiles the grid into disjoint k^3 patches (cells beyond the last whole patch
-        are dropped, as Conv3d does) and applies the same affine map to each: with the patch's
-        values flattened in the weight's (in_channel, kx, ky, kz) order, out = W.view(out, -1) @
-        patch + b. Runs channels-last, [B, X, Y, Z, C], and returns Conv3d's layout
-        float[B, C, X', Y', Z'] so ``fc`` is unchanged. Its backward is a matmul, where Conv3d's
-        CPU backward cost about 4x its forward. The "value" encoding shuffles the uint8 grid
-        before the float conversion (a quarter of the bytes to move).
+        Such a Conv3d tiles its input into disjoint k^3 patches and applies one affine map to
+        each: out = W @ patch + b. Composed over L layers, output cell m of the last layer reads
+        input cell x = ((m k_L + j_L) k_{L-1} + j_{L-1}) ... k_1 + j_1 on every axis (cells
+        beyond the last whole patch are dropped, as Conv3d does). So one permutation of the
+        uint8 grid, to [B, m_L, j_L, ..., j_2, j_1] (each j a (x, y, z) triple), lays out every
+        layer's patches contiguously: layer l's outputs, rows [..., j_l] x channels, reshape to
+        layer l+1's patches without a copy. Weights are read in (kx, ky, kz, c) order to match.
+        The permutation moves uint8 (a quarter of float's bytes), and whole k1z runs of z cells
+        as one 2/4/8-byte word where it can. Returns Conv3d's layout float[B, C, X', Y', Z'],
+        so ``fc`` is unchanged.
+
+        Layer 1 is sparse: with the "value" and "onehot" encodings an empty patch has input 0
+        and output act(b) exactly, so only non-empty patches (about 1 in 8 in a PPO batch of the
+        CPU preset) are converted to float and multiplied; the rest are filled with act(b).
         """
-        if self.encoding == "value":
-            x = obs.unsqueeze(-1)
-        else:
-            x = self.channels_of(obs).permute(0, 2, 3, 4, 1)
         mods = list(self.conv)
-        for conv, act in zip(mods[::2], mods[1::2], strict=True):
-            kx, ky, kz = conv.kernel_size
-            b, nx, ny, nz, c = x.shape
-            mx, my, mz = nx // kx, ny // ky, nz // kz
-            x = x[:, : mx * kx, : my * ky, : mz * kz]
-            x = x.reshape(b, mx, kx, my, ky, mz, kz, c).permute(0, 1, 3, 5, 7, 2, 4, 6)
-            x = x.reshape(b, mx, my, mz, c * kx * ky * kz).to(conv.weight.dtype)
-            x = act(nn.functional.linear(x, conv.weight.reshape(conv.out_channels, -1), conv.bias))
-        return x.permute(0, 4, 1, 2, 3)
+        convs = mods[::2]
+        kernels = [tuple(c.kernel_size) for c in convs]
+        b = obs.shape[0]
+        # m_L per axis, and the cells used: m_L * prod(k_l)
+        out_size = list(self.conv_out_shape[1:])
+        span = [math.prod(k[a] for k in kernels) for a in range(3)]
+        used = [m * s for m, s in zip(out_size, span, strict=True)]
+        if used != list(obs.shape[1:]):
+            obs = obs[:, : used[0], : used[1], : used[2]]
+        if not obs.is_contiguous():
+            obs = obs.contiguous()
+        # innermost k1z cells as one machine word (the permutation then moves words, not bytes)
+        word = {2: torch.int16, 4: torch.int32, 8: torch.int64}.get(kernels[0][2])
+        if word is not None and obs.storage_offset() % kernels[0][2] == 0:
+            x = obs.view(word)
+            zk = kernels[1:]
+        else:
+            x = obs
+            zk = kernels
+        # axis a of length used[a] -> (m_L, k_L, ..., k_1): dims ordered outermost first
+        shape = [b]
+        ax_dims: list[list[int]] = []
+        for a in range(3):
+            ks = [k[a] for k in reversed(kernels if a < 2 else zk)]
+            ax_dims.append(list(range(len(shape), len(shape) + 1 + len(ks))))
+            shape += [out_size[a], *ks]
+        x = x.reshape(shape)
+        n_layers = len(kernels)
+        order = [0] + [ax_dims[a][0] for a in range(3)]
+        for l in range(n_layers):  # j_L first ... j_1 last
+            for a in range(3):
+                if 1 + l < len(ax_dims[a]):
+                    order.append(ax_dims[a][1 + l])
+        x = x.permute(order).contiguous()
+        if x.dtype != torch.uint8:
+            x = x.view(torch.uint8)
+        k1 = math.prod(kernels[0])
+        patches = x.reshape(-1, k1)  # [rows, k1^3] uint8, rows = B * all patch positions
+        y = self._first_layer(patches, convs[0], mods[1])
+        for conv, act in zip(convs[1:], mods[3::2], strict=True):
+            w = conv.weight.permute(0, 2, 3, 4, 1).reshape(conv.out_channels, -1)  # (kx, ky, kz, c)
+            y = act(nn.functional.linear(y.reshape(-1, w.shape[1]), w, conv.bias))
+        return y.reshape(b, *out_size, -1).permute(0, 4, 1, 2, 3)
+
+    def _patch_channels(self, patches: torch.Tensor) -> torch.Tensor:
+        """uint8[R, k^3] patches -> float[R, k^3 * C] layer-1 input in (kx, ky, kz, c) order."""
+        if self.encoding == "value":
+            return patches.float()
+        if self.encoding == "onehot":
+            values = torch.arange(1, NUM_CELL_VALUES, device=patches.device, dtype=patches.dtype)
+            return (patches.unsqueeze(-1) == values).flatten(1).float()
+        return self.embedding(patches.long()).flatten(1)
+
+    def _first_layer(self, patches: torch.Tensor, conv: nn.Conv3d, act: nn.Module) -> torch.Tensor:
+        """uint8[R, k^3] -> float[R, C1]: act(W x + b) per patch, only non-empty patches multiplied."""
+        w = conv.weight.permute(0, 2, 3, 4, 1).reshape(conv.out_channels, -1)
+        if self.encoding == "embedding" or patches.shape[1] % 8:
+            return act(nn.functional.linear(self._patch_channels(patches), w, conv.bias))
+        full = patches.view(torch.int64).ne(0).any(-1)  # [R]: the patch has a non-empty cell
+        idx = full.nonzero().squeeze(1)
+        if idx.numel() > patches.shape[0] // 2:  # dense is cheaper
+            return act(nn.functional.linear(self._patch_channels(patches), w, conv.bias))
+        y = act(nn.functional.linear(self._patch_channels(patches[idx]), w, conv.bias))
+        empty = act(conv.bias)  # W @ 0 + b
+        return empty.expand(patches.shape[0], -1).index_put((idx,), y)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str, out_std: float) -> nn.Sequential:

@@ -93,3 +93,33 @@ def test_patch_path_is_the_conv_stack(encoding):
         torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
     # overlapping kernels keep Conv3d
     assert not GridEncoder((16, 16, 8), channels=(4,), kernel_sizes=3, strides=2, paddings=1).patchify
+
+
+@pytest.mark.parametrize("encoding", ["value", "onehot"])
+@pytest.mark.parametrize("shape", [(32, 32, 16), (18, 16, 9)])
+def test_sparse_first_layer_is_the_conv_stack(encoding, shape):
+    """A grid with few occupied cells (as the drill-frame observation: ~1 in 8 patches holds one)
+    takes the sparse layer-1 path: features and gradients still equal Conv3d's, and empty patches
+    give exactly act(b)."""
+    torch.manual_seed(1)
+    enc = GridEncoder(shape, channels=(4, 6), kernel_sizes=(4, 2), strides=(4, 2), paddings=0, encoding=encoding)
+    g = torch.Generator().manual_seed(2)
+    obs = torch.randint(1, 3, (6, *shape), generator=g, dtype=torch.uint8)
+    obs *= torch.rand(obs.shape, generator=g) < 0.004  # ~0.4 % of cells: most 4^3 patches empty
+    cut = obs[:, : shape[0] // 8 * 8, : shape[1] // 8 * 8, : shape[2] // 8 * 8]
+    full = cut.reshape(6, cut.shape[1] // 4, 4, cut.shape[2] // 4, 4, -1, 4).amax((2, 4, 6)) > 0
+    assert 0 < full.float().mean() < 0.5  # below half the patches: the sparse branch runs
+    outs, grads = [], []
+    for patch in (False, True):
+        enc.patchify = patch
+        enc.zero_grad()
+        y = enc(obs)
+        (y * torch.linspace(-1, 1, y.shape[-1])).sum().backward()
+        outs.append(y.detach())
+        grads.append([p.grad.clone() for p in enc.parameters()])
+    torch.testing.assert_close(outs[1], outs[0], rtol=1e-5, atol=1e-6)
+    for g1, g0 in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
+    # the all-empty grid: every layer-1 output is act(b1), so the features are a constant row
+    empty = enc(torch.zeros(2, *shape, dtype=torch.uint8))
+    assert torch.equal(empty[0], empty[1])
