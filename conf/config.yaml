@@ -20,6 +20,7 @@ seed: 0
 device: cpu
 num_threads: 1        # torch CPU threads; the CPU is shared, keep it at 1-2
 resume: null          # a run folder: continue it from checkpoints/last.pt
+init_from: null       # a run folder or .pt: start actor + critic from its weights (new run)
 
 checkpoint:
   every_batches: 10

@@ -59,6 +59,9 @@ class SafetyConfig:
     lr: float = 3e-4  # Adam learning rate of the ensemble's own optimiser
     max_grad_norm: float = 1.0  # gradient clipping of the ensemble
     epochs: int = 1  # passes of the ensemble over each collected batch (minibatches of algo.minibatch_size)
+    # expectile of l_safe the heads regress: 0.5 = the mean (MSE, the SPEC's); below 0.5 over-prediction
+    # costs more than under-prediction, 2(1 - tau) vs 2 tau: a conservative filter (docs/training.md)
+    expectile: float = 0.5
     lmbda: float = 1.0  # filter: intervene where mean - lmbda * std < margin
     margin: float = 0.0  # filter margin in mm (0 = paper) when margin_mode = constant
     margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region)
@@ -111,6 +114,9 @@ class AlgoConfig:
     # way towards the GS-aligned pose (docs/training.md, "Start-pose curriculum")
     start_align: float = 0.0  # 0 = off; 1 = the first batches may start on the GS axis
     start_align_until: float = 0.5  # fraction of total_frames over which it falls to 0
+    # false: collect with the (fixed) policy and train only the safety ensemble, e.g. a new filter
+    # for a trained policy (init_from=<run folder>); PPO's update and GAE are skipped
+    train_policy: bool = True
     loss: PPOLossConfig = field(default_factory=PPOLossConfig)
     gae: GAEConfig = field(default_factory=GAEConfig)
 
@@ -155,6 +161,9 @@ class TrainConfig:
     device: str = "cpu"  # torch device of env, models and losses
     num_threads: int = 1  # torch CPU threads (keep small on a shared machine)
     resume: str | None = None  # a run folder: continue from its last.pt
+    # a run folder (its last.pt) or a .pt file: start the actor and critic from its weights (a new
+    # run: frames, optimisers and the safety ensemble start fresh)
+    init_from: str | None = None
     anatomy: Any = None  # anatomy source (group conf/anatomy); keys = its builder's keywords
     env: Any = None  # simulator/env (group conf/env); keys = its constructor's keywords
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -381,7 +381,8 @@ class Trainer:
         self.loss, self.gae = make_ppo_loss(self.agent.actor, self.agent.critic, self.agent.value,
                                             **OmegaConf.to_container(a.loss), **OmegaConf.to_container(a.gae))
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=a.lr, eps=a.adam_eps)
-        self.safety_loss = SafetyEnsembleLoss(self.agent.ensemble, seed=cfg.seed)
+        self.safety_loss = SafetyEnsembleLoss(self.agent.ensemble, seed=cfg.seed,
+                                              expectile=float(cfg.safety.expectile))
         ens = self.agent.ensemble
         self.safety_params = list(ens.heads.parameters() if cfg.safety.share_encoder else ens.parameters())
         self.safety_optim = torch.optim.Adam(self.safety_params, lr=cfg.safety.lr)
@@ -463,6 +464,25 @@ class Trainer:
         self.env.set_seed(int(self.cfg.seed) + 1000 * self.batches)
         log.info("resumed from %s at %d frames (%d batches)", path, self.frames, self.batches)
 
+    def init_from(self, source: str | Path) -> None:
+        """Start the actor and critic from the weights of a run folder (its last.pt) or a .pt file.
+
+        Only the policy's networks are taken: frames, optimisers, the curriculum and the safety
+        ensemble start fresh (a new filter for a trained policy, or PPO fine-tuning).
+        """
+        state = runs.load_checkpoint(source)
+        if list(state.get("grid_shape", [])) != list(self.grid_shape):
+            raise runs.CheckpointError(
+                f"init_from={source} was trained on observation grid {state.get('grid_shape')}, "
+                f"the current env gives {list(self.grid_shape)}"
+            )
+        mods = self.agent.modules()
+        for name in ("actor", "value"):
+            prefix = f"{name}."
+            part = {k[len(prefix):]: v for k, v in state["modules"].items() if k.startswith(prefix)}
+            runs.load_module_state(mods[name], part, f"{source} ({name})")
+        log.info("actor and critic initialised from %s (%d frames there)", source, int(state.get("frames", 0)))
+
     def save(self, metrics: dict[str, float]) -> None:
         runs.save_checkpoint(self.run_dir, "last", self.state())
         value = metrics.get(self.cfg.checkpoint.best_metric)
@@ -482,10 +502,11 @@ class Trainer:
         for group in self.optim.param_groups:
             group["lr"] = a.lr * factor
         data = data.to(self.device)
-        if a.reward_scale != 1.0:
-            data.set(("next", "reward"), data.get(("next", "reward")) * a.reward_scale)
-        with torch.no_grad():
-            self.gae(data)
+        if a.train_policy:
+            if a.reward_scale != 1.0:
+                data.set(("next", "reward"), data.get(("next", "reward")) * a.reward_scale)
+            with torch.no_grad():
+                self.gae(data)
         # drop the features of the collection/GAE passes (the loss must compute its own) and
         # "next" (GAE has used it): minibatch gathers then copy only what the losses read
         flat = data.reshape(-1).exclude(FEATURES_KEY, CRITIC_FEATURES_KEY, "next")
@@ -499,7 +520,7 @@ class Trainer:
 
         params = list(self.loss.parameters())
         warmup = self.frames < a.actor_warmup_frames
-        for _ in range(a.ppo_epochs):
+        for _ in range(a.ppo_epochs if a.train_policy else 0):
             for idx in torch.randperm(n, device=self.device).split(mb):
                 out = self.loss(take_rows(flat, idx))
                 if warmup:  # critic only: the actor's policy stays the exploring prior
@@ -679,6 +700,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     trainer = Trainer(cfg, run_dir)
     if cfg.resume:
         trainer.load(runs.checkpoint_path(run_dir, "last"))
+    elif cfg.init_from:
+        trainer.init_from(cfg.init_from)
     return trainer.run()
 
 
@@ -690,6 +713,9 @@ def prepare_run(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -
     (not ``resume``, not ``hydra.*``, no group choices) apply on top, e.g. a larger
     ``algo.total_frames``; the result is written as resume_<k>.yaml.
     """
+    if cfg.get("resume") and cfg.get("init_from"):
+        raise ValueError(f"resume={cfg.resume} and init_from={cfg.init_from} exclude each other: resume "
+                         "continues a run in its folder, init_from starts a new run from another's weights")
     run_dir.mkdir(parents=True, exist_ok=True)
     if not cfg.resume:
         cfg = typed(cfg)

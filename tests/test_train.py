@@ -181,6 +181,29 @@ def test_corrupt_or_incompatible_checkpoint_fails_clearly(smoke_run, tmp_path):
         train(cfg, tmp_path)
 
 
+def test_init_from_a_run_trains_only_the_safety_ensemble(smoke_run, tmp_path):
+    """init_from=<run> algo.train_policy=false: a new run whose actor and critic are the source's
+    weights and stay so (no PPO update), while a fresh safety ensemble trains (a new filter for a
+    trained policy)."""
+    run_dir, _ = smoke_run
+    src = runs.load_checkpoint(run_dir)["modules"]
+    new_dir = tmp_path / "refit"
+    out = _run(["+experiment=smoke", f"init_from={run_dir}", "algo.train_policy=false", "safety.expectile=0.25",
+                f"hydra.run.dir={new_dir}", "logger.mode=disabled"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    state = runs.load_checkpoint(new_dir)
+    for k, v in src.items():
+        if k.startswith(("actor.", "value.")):
+            assert torch.equal(state["modules"][k], v), k
+    heads = [k for k in src if k.startswith("ensemble.heads")]
+    assert heads and not all(torch.equal(state["modules"][k], src[k]) for k in heads)
+    metrics = runs.read_metrics(new_dir)
+    assert "safety/mse" in metrics and "train/loss_objective" not in metrics
+    assert state["config"]["safety"]["expectile"] == 0.25
+    with pytest.raises(ValueError, match="exclude each other"):
+        prepare_run(_compose("+experiment=smoke", f"resume={run_dir}", f"init_from={run_dir}"), tmp_path / "x")
+
+
 # --- learning -------------------------------------------------------------------------------
 
 

@@ -4,6 +4,7 @@ time_limit_s: null         # seconds; stop early (save + evaluate) when reached
 frames_per_batch: 6400     # a multiple of env.num_envs; = num_envs x horizon (32 x 200) gives whole episodes
 ppo_epochs: 4
 actor_warmup_frames: 0     # frames that train only the critic + safety ensemble (actor frozen)
+train_policy: true         # false: only the safety ensemble trains (a fixed policy, see init_from)
 minibatch_size: 1024
 lr: 3.0e-4
 lr_schedule: linear        # constant | linear | cosine

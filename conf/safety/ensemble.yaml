@@ -8,6 +8,7 @@ scale_mm: 100.0            # heads predict l_safe / scale_mm; = env l_max
 lr: 3.0e-4
 max_grad_norm: 1.0
 epochs: 1                  # ensemble passes over each batch
+expectile: 0.5             # l_safe expectile regressed: 0.5 = mean (MSE); < 0.5 conservative
 lmbda: 1.0                 # filter: backward where mean - lmbda * std < margin
 margin: 0.0                # mm; 0 = the paper's rule
 margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region)

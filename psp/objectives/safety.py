@@ -16,7 +16,11 @@ class SafetyEnsembleLoss(nn.Module):
 
     loss = (1/K) sum_k [ sum_b w_bk (pred_bk - y_b)^2 / sum_b w_bk ] / scale_mm^2
 
-    with w_bk ~ Poisson(1) (``bootstrap_weights``), y = ``target_key`` (mm), pred in mm. Dividing
+    with w_bk ~ Poisson(1) (``bootstrap_weights``), y = ``target_key`` (mm), pred in mm. With an
+    ``expectile`` tau other than 0.5 each squared error is weighted 2(1 - tau) where the head
+    over-predicts (pred > y) and 2 tau where it under-predicts: the heads then regress the tau-
+    expectile of l_safe given the observation (tau = 0.5: the mean, plain MSE), and tau < 0.5
+    makes them cautious where the partial view leaves l_safe uncertain. Dividing
     by scale_mm^2 (= l_max) puts the loss on the [0, 1] target scale, so one learning rate fits
     any l_max. Weights are read from "bootstrap_weights" float[B, K] when the batch carries them
     (draw them once per collected batch so that every PPO epoch sees the same resample), else
@@ -27,6 +31,7 @@ class SafetyEnsembleLoss(nn.Module):
         obs_key: observation key.
         target_key: l_safe target key, float[B] or [B, 1] mm.
         seed: seed of the generator used when weights are drawn here.
+        expectile: tau in (0, 1); 0.5 = MSE.
 
     Returns (forward): TensorDict with "loss_safety" (scalar, to minimise), "mse_mm2" (plain MSE
     in mm^2 over heads and samples, unweighted: for logging), "rmse_mm" and "std_mm" (mean
@@ -35,8 +40,11 @@ class SafetyEnsembleLoss(nn.Module):
     """
 
     def __init__(self, ensemble: SafetyEnsemble, obs_key: str = "observation",
-                 target_key: str = "safe_distance", seed: int = 0):
+                 target_key: str = "safe_distance", seed: int = 0, expectile: float = 0.5):
         super().__init__()
+        if not 0.0 < float(expectile) < 1.0:
+            raise ValueError(f"safety.expectile must lie strictly between 0 and 1 (0.5 = MSE), got {expectile}")
+        self.expectile = float(expectile)
         self.ensemble = ensemble
         self.obs_key = obs_key
         self.target_key = target_key
@@ -58,7 +66,12 @@ class SafetyEnsembleLoss(nn.Module):
         else:
             w = self.draw_weights(pred.shape[0]).to(pred)
         sq = (pred - target).pow(2)  # [B, K]
-        per_head = (w * sq).sum(0) / w.sum(0).clamp_min(1.0)  # [K]
+        if self.expectile != 0.5:  # asymmetric squares: 2(1 - tau) above the target, 2 tau below
+            tau = self.expectile
+            sq_fit = sq * torch.where(pred.detach() > target, 2.0 * (1.0 - tau), 2.0 * tau)
+        else:
+            sq_fit = sq
+        per_head = (w * sq_fit).sum(0) / w.sum(0).clamp_min(1.0)  # [K]
         loss = per_head.mean() / self.ensemble.scale_mm**2
         mse = sq.detach().mean()
         pred = pred.detach()

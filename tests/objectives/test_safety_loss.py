@@ -69,3 +69,38 @@ def test_weights_are_drawn_when_absent_and_differ_per_head():
     td = TensorDict(observation=torch.zeros(4, 2, 2, 2, dtype=torch.uint8), safe_distance=torch.ones(4, 1),
                     batch_size=[4])
     assert torch.isfinite(loss(td)["loss_safety"])
+
+
+def test_expectile_weights_over_and_under_prediction_by_hand():
+    """tau = 0.2: an over-prediction's square counts 2(1 - 0.2) = 1.6, an under-prediction's 2 * 0.2
+    = 0.4; tau = 0.5 is plain MSE (both 1)."""
+    ens = _ensemble([2.0, 4.0], scale_mm=10.0)
+    td = TensorDict(observation=torch.zeros(2, 2, 2, 2, dtype=torch.uint8),
+                    safe_distance=torch.tensor([1.0, 3.0]), batch_size=[2])
+    td[WEIGHTS_KEY] = torch.ones(2, 2)
+    # head 0 (pred 2): +1 over sample 0 (1.6 * 1), -1 under sample 1 (0.4 * 1) -> (1.6 + 0.4) / 2 = 1.0
+    # head 1 (pred 4): +3 over (1.6 * 9 = 14.4), +1 over (1.6 * 1) -> (14.4 + 1.6) / 2 = 8.0
+    # loss = mean(1.0, 8.0) / 100 = 0.045;  MSE: head 0 (1 + 1) / 2 = 1, head 1 (9 + 1) / 2 = 5 -> 0.03
+    assert SafetyEnsembleLoss(ens, expectile=0.2)(td)["loss_safety"].item() == pytest.approx(0.045)
+    out = SafetyEnsembleLoss(ens, expectile=0.5)(td)
+    assert out["loss_safety"].item() == pytest.approx(0.03)
+    assert out["mse_mm2"].item() == pytest.approx(3.0)  # the logged MSE stays the plain one
+    with pytest.raises(ValueError, match="safety.expectile must lie strictly between 0 and 1"):
+        SafetyEnsembleLoss(ens, expectile=1.0)
+
+
+def test_expectile_below_half_fits_below_the_mean():
+    """Targets 0 and 10 mm equally often: MSE fits 5 mm; the 0.2-expectile m solves
+    0.2 (10 - m) = 0.8 m, m = 2 mm."""
+    torch.manual_seed(0)
+    ens = _ensemble([5.0, 5.0], scale_mm=10.0)
+    td = TensorDict(observation=torch.zeros(2, 2, 2, 2, dtype=torch.uint8),
+                    safe_distance=torch.tensor([0.0, 10.0]), batch_size=[2])
+    td[WEIGHTS_KEY] = torch.ones(2, 2)
+    loss = SafetyEnsembleLoss(ens, expectile=0.2)
+    opt = torch.optim.SGD(ens.parameters(), lr=0.5)
+    for _ in range(300):
+        opt.zero_grad()
+        loss(td)["loss_safety"].backward()
+        opt.step()
+    assert loss(td)["mean_mm"].tolist() == pytest.approx([2.0, 2.0], abs=1e-3)
