@@ -218,7 +218,9 @@ class GridEncoder(nn.Module):
     def _first_layer(self, patches: torch.Tensor, conv: nn.Conv3d, act: nn.Module) -> torch.Tensor:
         """uint8[R, k^3] -> float[R, C1]: act(W x + b) per patch, only non-empty patches multiplied."""
         w = conv.weight.permute(0, 2, 3, 4, 1).reshape(conv.out_channels, -1)
-        if self.encoding == "embedding" or patches.shape[1] % 8:
+        # dense where empty cells are not zero inputs, and off the CPU (nonzero() would sync the GPU
+        # every minibatch, and a GPU matmul of the whole batch is cheap)
+        if self.encoding == "embedding" or patches.shape[1] % 8 or patches.device.type != "cpu":
             return act(nn.functional.linear(self._patch_channels(patches), w, conv.bias))
         full = patches.view(torch.int64).ne(0).any(-1)  # [R]: the patch has a non-empty cell
         idx = full.nonzero().squeeze(1)
