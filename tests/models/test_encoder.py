@@ -71,6 +71,22 @@ def test_mlp_last_layer_gain():
     assert torch.allclose(gram, 0.01**2 * torch.eye(11), atol=1e-7)
 
 
+def _assert_patch_path_matches_conv(enc, obs):
+    """Features and parameter gradients of the patch path equal Conv3d's on ``obs``."""
+    outs, grads = [], []
+    for patch in (False, True):
+        enc.patchify = patch
+        enc.zero_grad()
+        y = enc(obs)
+        (y * torch.linspace(-1, 1, y.shape[-1])).sum().backward()
+        outs.append(y.detach())
+        grads.append([p.grad.clone() for p in enc.parameters()])
+    enc.patchify = True
+    torch.testing.assert_close(outs[1], outs[0], rtol=1e-5, atol=1e-6)
+    for g1, g0 in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize("encoding", ["value", "onehot", "embedding"])
 def test_patch_path_is_the_conv_stack(encoding):
     """kernel = stride, no padding: the patch-matmul path gives Conv3d's features and gradients
@@ -80,17 +96,7 @@ def test_patch_path_is_the_conv_stack(encoding):
                       encoding=encoding)
     assert enc.patchify
     obs = torch.randint(0, 3, (5, 18, 16, 9), dtype=torch.uint8)
-    outs, grads = [], []
-    for patch in (False, True):
-        enc.patchify = patch
-        enc.zero_grad()
-        y = enc(obs)
-        (y * torch.linspace(-1, 1, y.shape[-1])).sum().backward()
-        outs.append(y.detach())
-        grads.append([p.grad.clone() for p in enc.parameters()])
-    torch.testing.assert_close(outs[1], outs[0], rtol=1e-5, atol=1e-6)
-    for g1, g0 in zip(grads[1], grads[0], strict=True):
-        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
+    _assert_patch_path_matches_conv(enc, obs)
     # overlapping kernels keep Conv3d
     assert not GridEncoder((16, 16, 8), channels=(4,), kernel_sizes=3, strides=2, paddings=1).patchify
 
@@ -109,17 +115,7 @@ def test_sparse_first_layer_is_the_conv_stack(encoding, shape):
     cut = obs[:, : shape[0] // 8 * 8, : shape[1] // 8 * 8, : shape[2] // 8 * 8]
     full = cut.reshape(6, cut.shape[1] // 4, 4, cut.shape[2] // 4, 4, -1, 4).amax((2, 4, 6)) > 0
     assert 0 < full.float().mean() < 0.5  # below half the patches: the sparse branch runs
-    outs, grads = [], []
-    for patch in (False, True):
-        enc.patchify = patch
-        enc.zero_grad()
-        y = enc(obs)
-        (y * torch.linspace(-1, 1, y.shape[-1])).sum().backward()
-        outs.append(y.detach())
-        grads.append([p.grad.clone() for p in enc.parameters()])
-    torch.testing.assert_close(outs[1], outs[0], rtol=1e-5, atol=1e-6)
-    for g1, g0 in zip(grads[1], grads[0], strict=True):
-        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
+    _assert_patch_path_matches_conv(enc, obs)
     # the all-empty grid: every layer-1 output is act(b1), so the features are a constant row
     empty = enc(torch.zeros(2, *shape, dtype=torch.uint8))
     assert torch.equal(empty[0], empty[1])
