@@ -436,14 +436,19 @@ class Trainer:
             "safety_rng": self.safety_loss.generator.get_state(),
         }
 
-    def load(self, path: Path) -> None:
-        """Restore from a checkpoint (``CheckpointError`` when corrupt or incompatible)."""
+    def _load_state(self, path: str | Path) -> dict[str, Any]:
+        """``runs.load_checkpoint`` plus the check that it saw this env's observation grid."""
         state = runs.load_checkpoint(path)
-        if list(state["grid_shape"]) != list(self.grid_shape):
+        if list(state.get("grid_shape", [])) != list(self.grid_shape):
             raise runs.CheckpointError(
-                f"checkpoint {path} was trained on observation grid {state['grid_shape']}, "
+                f"checkpoint {path} was trained on observation grid {state.get('grid_shape')}, "
                 f"the current env gives {list(self.grid_shape)}"
             )
+        return state
+
+    def load(self, path: Path) -> None:
+        """Restore from a checkpoint (``CheckpointError`` when corrupt or incompatible)."""
+        state = self._load_state(path)
         runs.load_module_state(self.agent.modules(), state["modules"], str(path))
         try:
             self.optim.load_state_dict(state["optimizers"]["ppo"])
@@ -470,12 +475,7 @@ class Trainer:
         Only the policy's networks are taken: frames, optimisers, the curriculum and the safety
         ensemble start fresh (a new filter for a trained policy, or PPO fine-tuning).
         """
-        state = runs.load_checkpoint(source)
-        if list(state.get("grid_shape", [])) != list(self.grid_shape):
-            raise runs.CheckpointError(
-                f"init_from={source} was trained on observation grid {state.get('grid_shape')}, "
-                f"the current env gives {list(self.grid_shape)}"
-            )
+        state = self._load_state(source)
         mods = self.agent.modules()
         for name in ("actor", "value"):
             prefix = f"{name}."

@@ -169,10 +169,7 @@ class GridEncoder(nn.Module):
         out_size = list(self.conv_out_shape[1:])
         span = [math.prod(k[a] for k in kernels) for a in range(3)]
         used = [m * s for m, s in zip(out_size, span, strict=True)]
-        if used != list(obs.shape[1:]):
-            obs = obs[:, : used[0], : used[1], : used[2]]
-        if not obs.is_contiguous():
-            obs = obs.contiguous()
+        obs = obs[:, : used[0], : used[1], : used[2]].contiguous()  # no copy when nothing is cropped
         # innermost k1z cells as one machine word (the permutation then moves words, not bytes)
         word = {2: torch.int16, 4: torch.int32, 8: torch.int64}.get(kernels[0][2])
         if word is not None and obs.storage_offset() % kernels[0][2] == 0:
@@ -220,11 +217,10 @@ class GridEncoder(nn.Module):
         w = conv.weight.permute(0, 2, 3, 4, 1).reshape(conv.out_channels, -1)
         # dense where empty cells are not zero inputs, and off the CPU (nonzero() would sync the GPU
         # every minibatch, and a GPU matmul of the whole batch is cheap)
-        if self.encoding == "embedding" or patches.shape[1] % 8 or patches.device.type != "cpu":
-            return act(nn.functional.linear(self._patch_channels(patches), w, conv.bias))
-        full = patches.view(torch.int64).ne(0).any(-1)  # [R]: the patch has a non-empty cell
-        idx = full.nonzero().squeeze(1)
-        if idx.numel() > patches.shape[0] // 2:  # dense is cheaper
+        idx = None
+        if self.encoding != "embedding" and patches.shape[1] % 8 == 0 and patches.device.type == "cpu":
+            idx = patches.view(torch.int64).ne(0).any(-1).nonzero().squeeze(1)  # patches with a cell
+        if idx is None or idx.numel() > patches.shape[0] // 2:  # dense (then also the cheaper one)
             return act(nn.functional.linear(self._patch_channels(patches), w, conv.bias))
         y = act(nn.functional.linear(self._patch_channels(patches[idx]), w, conv.bias))
         empty = act(conv.bias)  # W @ 0 + b

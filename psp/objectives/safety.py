@@ -66,11 +66,9 @@ class SafetyEnsembleLoss(nn.Module):
         else:
             w = self.draw_weights(pred.shape[0]).to(pred)
         sq = (pred - target).pow(2)  # [B, K]
-        if self.expectile != 0.5:  # asymmetric squares: 2(1 - tau) above the target, 2 tau below
-            tau = self.expectile
-            sq_fit = sq * torch.where(pred.detach() > target, 2.0 * (1.0 - tau), 2.0 * tau)
-        else:
-            sq_fit = sq
+        # asymmetric squares: 2(1 - tau) above the target, 2 tau below (both exactly 1 at tau = 0.5)
+        tau = self.expectile
+        sq_fit = sq * torch.where(pred.detach() > target, 2.0 * (1.0 - tau), 2.0 * tau)
         per_head = (w * sq_fit).sum(0) / w.sum(0).clamp_min(1.0)  # [K]
         loss = per_head.mean() / self.ensemble.scale_mm**2
         mse = sq.detach().mean()
