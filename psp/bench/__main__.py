@@ -12,6 +12,7 @@ import sys
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "sim": ("psp.bench.sim", "batched simulator vs the numpy reference: drill-steps/s and bytes per drill"),
     "train": ("psp.bench.train", "end-to-end training frames/s (collect + PPO + safety update) per preset"),
+    "lsafe": ("psp.bench.lsafe", "safe distance vs the simulator's own verdicts on translated drills (lattice on/off)"),
 }
 
 

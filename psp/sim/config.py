@@ -44,6 +44,10 @@ class SimConfig:
     axial_step_ratio: float = 0.9  # used when axial_step is None: just finer than the grid
     disk_density: float = 1.25  # cross-section points per grid spacing (psp.sim.cylinder.disk_size)
     disk_patterns: int = 8  # slice k uses the disk rotated by k * 0.618 turns (k mod this many patterns)
+    # slices on a lattice fixed along the drill axis (nearest lattice point to the tip = slice 0):
+    # a move along the axis re-samples the same slices, so l_safe is exact for it (docs/simulator.md,
+    # "Slice lattice"); false = slice 0 on the tip, patterns indexed from it (before 2026-12-18)
+    slice_lattice: bool = True
     # --- safety (SPEC 5) ---
     l_max: float = 100.0  # safe distance is clipped to [0, l_max] mm
     tip_exit_fraction: float = 0.0  # tip slice has "left bone" when its bone fraction <= this

@@ -3,10 +3,13 @@
 Nearly all simulator time goes here, so these are pure tensor functions of one chunk of
 drills (run eagerly, or ``torch.compile``-d when ``SimConfig.compile``).
 
-Slices. Slice k (an integer) sits k * h behind the tip; k < 0 lies ahead of it (for l_safe).
-Slice k uses disk pattern k mod P (the Vogel spiral turned by k * 0.618 turns), so that a
-drill parallel to a grid axis does not see the same sub-voxel positions on every slice. A
-block of slices starts at a multiple of P, so its [slices, C] samples factorise into an axis
+Slices. Slice k (an integer) sits tau_k = k * h + phase behind the tip; k < 0 lies ahead of
+it (for l_safe). Slice k uses disk pattern (k - shift) mod P (the Vogel spiral turned by that
+many 0.618 turns), so that a drill parallel to a grid axis does not see the same sub-voxel
+positions on every slice. ``phase`` (mm, |phase| <= h / 2) and ``shift`` are per drill: the
+simulator sets them so that slices sit on a lattice fixed along the drill axis
+(``SimConfig.slice_lattice``, docs/simulator.md "Slice lattice"); 0 and 0 put slice 0 on the tip.
+A block of slices starts at a multiple of P, so its [slices, C] samples factorise into an axis
 part [slices] plus a cross-section part [P, C] and [N, S, C, 3] is never built.
 
 Labels. The grids are stored padded with one voxel of air on every side
@@ -31,27 +34,40 @@ from psp.anatomy.labels import CANCELLOUS, CORTICAL, NOGO, PRESERVE
 SCRATCH_FILL = 2**31 - 1
 
 
+def slice_patterns(disks: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """float[n, P, C, 2]: row p = the disk pattern of the slices k = p (mod P), (k - shift) mod P.
+
+    disks: float[P, C, 2].  shift: int64[n].
+    """
+    npat = disks.shape[0]
+    idx = torch.remainder(torch.arange(npat, device=disks.device)[None, :] - shift[:, None], npat)
+    return disks[idx]
+
+
 def _sample(flat: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
             radius: torch.Tensor, k_start: int, num: int, dims: torch.Tensor, offset: torch.Tensor,
-            disks: torch.Tensor, h: float, keep_coords: bool):
+            disks: torch.Tensor, h: float, keep_coords: bool, phase: torch.Tensor, shift: torch.Tensor):
     """Labels (uint8[n, num, C]) and flat indices (int32) of slices k_start .. k_start + num - 1.
 
     tip_v: padded voxel coordinates of the tip + 0.5 (so floor rounds). dims: int[n, 3] padded
-    grid shape. Returns (lab, lin, tau[num], u[n, P, C], v[n, P, C], coords) where coords are the
-    unrounded coordinates s_a (float[n, num, C] each) when ``keep_coords``.
+    grid shape. phase: float[n] mm, shift: int64[n] (module docstring). Returns (lab, lin,
+    tau[n, num], u[n, P, C], v[n, P, C], coords) where coords are the unrounded coordinates s_a
+    (float[n, num, C] each) when ``keep_coords``.
     """
     n = tip_v.shape[0]
     npat, C = disks.shape[0], disks.shape[1]
     nb = num // npat
     dev = tip_v.device
-    tau = (k_start + torch.arange(num, device=dev, dtype=tip_v.dtype)) * h  # [num] mm behind the tip
-    u = radius[:, None, None] * disks[None, :, :, 0]  # [n, P, C] mm along e_y
-    v = radius[:, None, None] * disks[None, :, :, 1]
+    # [n, num] mm behind the tip: k h (rounded to float32 first, as the C kernel does) + phase
+    tau = ((k_start + torch.arange(num, device=dev, dtype=tip_v.dtype)) * h)[None, :] + phase[:, None]
+    pats = slice_patterns(disks, shift)  # [n, P, C, 2]; k_start is a multiple of P
+    u = radius[:, None, None] * pats[..., 0]  # [n, P, C] mm along e_y
+    v = radius[:, None, None] * pats[..., 1]
     lin = None
     coords = []
     strides = (dims[:, 1] * dims[:, 2], dims[:, 2])
     for a in range(3):
-        ax = tip_v[:, a, None] - tau[None, :] * fx[:, a, None]  # [n, num]
+        ax = tip_v[:, a, None] - tau * fx[:, a, None]  # [n, num]
         cr = u * fy[:, a, None, None] + v * fz[:, a, None, None]  # [n, P, C] voxels
         s = (ax.view(n, nb, npat, 1) + cr[:, None]).view(n, num, C)
         if keep_coords:
@@ -74,13 +90,15 @@ def _inner_bone(bone_mask: torch.Tensor, inner: torch.Tensor | None) -> torch.Te
 
 def ahead_pass(flat: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
                radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor, disks: torch.Tensor,
-               h: float, k_start: int, num: int, inner: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+               h: float, k_start: int, num: int, phase: torch.Tensor, shift: torch.Tensor,
+               inner: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Per-slice (no-go, bone, inner bone) counts, int32[n, num], of the slices ahead of the tip.
 
+    phase: float[n] mm and shift: int64[n] place the slices (module docstring).
     ``inner``: bool[n, C] disk points at least ``wall_tolerance`` inside the wall (or None).
     """
-    lab, _, _, _, _, _ = _sample(flat, tip_v, fx, fy, fz, radius, k_start, num, dims, offset, disks, h, False)
+    lab, _, _, _, _, _ = _sample(flat, tip_v, fx, fy, fz, radius, k_start, num, dims, offset, disks, h, False,
+                                 phase, shift)
     nogo = (lab == NOGO).sum(-1, dtype=torch.int32)
     bm = (lab == CORTICAL) | (lab == CANCELLOUS)
     return nogo, bm.sum(-1, dtype=torch.int32), _inner_bone(bm, inner)
@@ -90,7 +108,8 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
                rows: torch.Tensor, tip_v: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, fz: torch.Tensor,
                to_b: torch.Tensor, radius: torch.Tensor, dims: torch.Tensor, offset: torch.Tensor,
                disks: torch.Tensor, h: float, num: int, drill_length: float, num_preserve: int,
-               rim: int = 0, margin: float = 1.0, inner: torch.Tensor | None = None, damage: bool = True
+               phase: torch.Tensor, shift: torch.Tensor, rim: int = 0, margin: float = 1.0,
+               inner: torch.Tensor | None = None, damage: bool = True
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The drill's own slices 0 .. num - 1: counts and damage.
 
@@ -105,16 +124,18 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
         radius: float[n].  dims: int64[n, 3] padded shapes.  offset: int64[n].
         disks: float[P, C, 2] (points ordered by radius).  h: mm.  num: slices (multiple of P).
         drill_length: L.  num_preserve: P.
+        phase: float[n] mm (|phase| <= h / 2), shift: int64[n]: where the slices sit (module docstring).
         rim: disk points 0..rim-1 lie at least ``margin`` mm inside the wall for every drill of
             this chunk, and a voxel centre is within ``margin`` of the sample in its voxel, so
             for them only the axial part of the centre test can fail (and only within
-            ``margin`` of the tip or of the far end).
+            ``margin`` of the tip or of the far end; slice k lies within h / 2 of k h).
         inner: bool[n, C] or None, as in ``ahead_pass``.
     Returns:
         (nogo, bone, cancellous) int32[n, num], new damage voxels int64[n], inner bone counts
         int32[n, num] (None without ``inner``).
     """
-    lab, lin, tau, u, v, s = _sample(flat, tip_v, fx, fy, fz, radius, 0, num, dims, offset, disks, h, damage)
+    lab, lin, tau, u, v, s = _sample(flat, tip_v, fx, fy, fz, radius, 0, num, dims, offset, disks, h, damage,
+                                     phase, shift)
     nogo = (lab == NOGO).sum(-1, dtype=torch.int32)
     bm = (lab == CORTICAL) | (lab == CANCELLOUS)
     bone = bm.sum(-1, dtype=torch.int32)
@@ -138,10 +159,11 @@ def drill_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tensor, 
     r2 = (radius * radius)[:, None, None, None]
     cv = cand.view(n, nb, npat, C)
     cv[..., rim:] &= qy * qy + qz * qz <= r2
-    # axial test where it can fail: slices within ``margin`` of the tip or of L
-    ends = [k for k in range(num) if k * h < margin or k * h > drill_length - margin]
+    # axial test where it can fail: slices within ``margin`` of the tip or of L (tau_k = k h + phase,
+    # |phase| <= h / 2; the same list as the C kernel's ``ends``)
+    ends = [k for k in range(num) if k * h - 0.5 * h < margin or k * h + 0.5 * h > drill_length - margin]
     ke = torch.tensor(ends, dtype=torch.int64, device=dev)
-    qx = -tau[ke][None, :, None]
+    qx = -tau[:, ke, None]
     for a in range(3):
         se = s[a][:, ke]
         qx = qx + to_b[:, 0, a, None, None] * (torch.floor(se) - se + 0.5)

@@ -107,8 +107,8 @@ def cancellous_length_counts(cancellous: torch.Tensor, num_disk: int | torch.Ten
 def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int | torch.Tensor, num_ahead: int,
                          num_back: int, axial_step: float, l_max: float,
                          tip_exit_fraction: float = 0.0, inner_bone: torch.Tensor | None = None,
-                         num_inner: torch.Tensor | None = None, entry_slices: torch.Tensor | None = None
-                         ) -> torch.Tensor:
+                         num_inner: torch.Tensor | None = None, entry_slices: torch.Tensor | None = None,
+                         phase: torch.Tensor | None = None) -> torch.Tensor:
     """l_safe (SPEC 5) from one extended cylinder: slices k = -K..S-1 (index j = k + K).
 
     Translating the drill forward by m slices (m = 0..K) makes slices [-m, S-1-m] its
@@ -116,6 +116,13 @@ def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int |
     [-m+1, S-1-m] while slice -m has left bone (the ``is_safe_counts`` rule). Returns
     float[N] mm: min(h * first unsafe m, l_max); 0 when the current pose (m = 0) is unsafe,
     l_max when no m <= K is unsafe. The true threshold lies in (l_safe - h, l_safe].
+
+    With ``phase`` (float[N] mm: slices on the axis lattice, slice k at k h + phase behind the
+    tip, |phase| <= h / 2, ``Simulator._slice_lattice``) the drill translated by delta is the
+    lattice drill m = floor((delta + phase) / h + 1/2) slices ahead, so the first unsafe m is
+    reached at exactly delta = (m - 1/2) h - phase: l_safe is then that distance, exact for
+    translations along the axis as the simulator itself judges them (min(., l_max); still 0
+    when the current pose is unsafe and l_max when no m <= K is: (K + 1/2) h - phase >= l_max).
 
     With ``inner_bone`` (int[N, K + S]) the wall-breach rule is applied to every translation too.
 
@@ -148,7 +155,10 @@ def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int |
         unsafe = unsafe | ((end >= lo) & (nonfull > 0))
     any_unsafe = unsafe.any(dim=1)
     first = torch.argmax(unsafe.int(), dim=1)  # first True (0 if none)
-    dist = (first.float() * axial_step).clamp(max=l_max)
+    dist = first.float() * axial_step
+    if phase is not None:
+        dist = torch.where(first > 0, dist - (0.5 * axial_step + phase), torch.zeros_like(dist)).clamp(min=0.0)
+    dist = dist.clamp(max=l_max)
     return torch.where(any_unsafe, dist, torch.full_like(dist, l_max))
 
 

@@ -6,8 +6,9 @@
  * separate multiply and add, and move a sample across a voxel face once in a few million.
  *
  * Per drill n and slice j = 0 .. KA + SB - 1 (slice k = j - KA behind the tip; k < 0 ahead),
- * disk pattern j mod P (KA is a multiple of P), point c = 0 .. C - 1:
- *   s_a = (tip_v[a] - tau_k * fx[a]) + (r u_c * fy[a] + r v_c * fz[a])     voxels, tau_k = k h
+ * disk pattern (j - shift_n) mod P (KA is a multiple of P), point c = 0 .. C - 1:
+ *   s_a = (tip_v[a] - tau_k * fx[a]) + (r u_c * fy[a] + r v_c * fz[a])     voxels,
+ *   tau_k = k h + phase_n  (phase and shift place the slices on the axis lattice; 0, 0 = tip)
  *   label = flat[offset + sum_a min(max(s_a, 0), dims_a - 1) * stride_a]
  * counts no-go and bone (and inner bone) for every slice, cancellous for k >= 0, and for
  * k >= 0 marks each preserve voxel whose centre is inside the drill cylinder in the drill's
@@ -32,6 +33,7 @@ typedef struct {
     const uint8_t *flat; const int32_t *ordinal; uint8_t *record; int64_t bytes_per;
     const int64_t *rows; const float *tip_v, *fx, *fy, *fz, *to_b, *radius;
     const int64_t *dims, *offset; const float *disks; int64_t P, C; double h; int64_t KA, SB;
+    const float *phase; const int64_t *shift;
     double drill_length; int64_t num_preserve, rim; double margin; const uint8_t *inner; int32_t damage;
     int32_t *nogo, *bone, *can; int64_t *new_damage; int32_t *inner_bone;
     int64_t lo, hi;
@@ -44,6 +46,7 @@ static void drill_range(const job_t *q) {
     const int64_t *rows = q->rows, *dims = q->dims, *offset = q->offset;
     const float *tip_v = q->tip_v, *fx = q->fx, *fy = q->fy, *fz = q->fz, *to_b = q->to_b, *radius = q->radius;
     const float *disks = q->disks; const uint8_t *inner = q->inner; const int32_t damage = q->damage;
+    const float *phase = q->phase; const int64_t *shift = q->shift;
     const double h = q->h, drill_length = q->drill_length, margin = q->margin;
     int32_t *nogo = q->nogo, *bone = q->bone, *can = q->can, *inner_bone = q->inner_bone;
     int64_t *new_damage = q->new_damage;
@@ -63,9 +66,11 @@ static void drill_range(const job_t *q) {
         float reach[3];
         for (int a = 0; a < 3; ++a) reach[a] = r * sqrtf(ey[a] * ey[a] + ez[a] * ez[a]) + 0.01f;
         int64_t fresh = 0;
+        const float ph = phase[d];
+        const int64_t sh = ((shift[d] % P) + P) % P;
         for (int64_t j = 0; j < J; ++j) {
             const int64_t k = j - KA;
-            const float tau = (float)k * hf;
+            const float tau = (float)k * hf + ph;
             const float ax0 = tv[0] - tau * ex[0], ax1 = tv[1] - tau * ex[1], ax2 = tv[2] - tau * ex[2];
             /* every sample of a slice beyond the grid's air padding in some axis (coordinate < 1, or
              * >= the padded size - 1) reads that padding, AIR: all counts are 0, nothing to mark */
@@ -77,9 +82,11 @@ static void drill_range(const job_t *q) {
                 if (k >= 0) can[SB * d + k] = 0;
                 continue;
             }
-            const float *pat = disks + 2 * C * (j % P);
-            /* the axial part of the centre test can only fail within margin of either end */
-            const int ends = k >= 0 && ((double)k * h < margin || (double)k * h > drill_length - margin);
+            const float *pat = disks + 2 * C * ((j - sh + P) % P);
+            /* the axial part of the centre test can only fail within margin of either end
+             * (slice k lies within h / 2 of k h) */
+            const int ends = k >= 0 && ((double)k * h - 0.5 * h < margin ||
+                                        (double)k * h + 0.5 * h > drill_length - margin);
             int32_t cn = 0, cb = 0, cc = 0, ci = 0;
             for (int64_t c = 0; c < C; ++c) {
                 const float u = r * pat[2 * c], v = r * pat[2 * c + 1];
@@ -144,11 +151,11 @@ void psp_cylinder(const uint8_t *flat, const int32_t *ordinal, uint8_t *record, 
                   int64_t n, const int64_t *rows, const float *tip_v, const float *fx, const float *fy,
                   const float *fz, const float *to_b, const float *radius, const int64_t *dims,
                   const int64_t *offset, const float *disks, int64_t P, int64_t C, double h, int64_t KA,
-                  int64_t SB, double drill_length, int64_t num_preserve, int64_t rim, double margin,
+                  int64_t SB, const float *phase, const int64_t *shift, double drill_length, int64_t num_preserve, int64_t rim, double margin,
                   const uint8_t *inner, int32_t damage, int32_t *nogo, int32_t *bone, int32_t *can,
                   int64_t *new_damage, int32_t *inner_bone, int32_t threads) {
     const job_t base = {flat, ordinal, record, bytes_per, rows, tip_v, fx, fy, fz, to_b, radius, dims, offset,
-                        disks, P, C, h, KA, SB, drill_length, num_preserve, rim, margin, inner, damage,
+                        disks, P, C, h, KA, SB, phase, shift, drill_length, num_preserve, rim, margin, inner, damage,
                         nogo, bone, can, new_damage, inner_bone, 0, n};
     int64_t t = threads < 1 ? 1 : threads;
     if (t > n) t = n;

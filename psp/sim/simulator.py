@@ -331,6 +331,7 @@ class Simulator:
         dims = self.bank.shape[grid]
         offset = self.bank.offset[grid]
         KA, SB = self._ahead_p, self._back_p
+        phase, shift = self._slice_lattice(tip, rot)
         nogo = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
         bone = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
         wall = self.config.wall_breach
@@ -361,12 +362,14 @@ class Simulator:
                     nk, bk, cd, dd, ik = native.cylinder_pass(
                         self.bank.flat, self._ordinal, rec_flat, self.record_bytes, rows, *args, to_b[rows], r, dm,
                         off, disks, self.h, KA, SB, self.config.drill_length, self.num_preserve, rim, self._margin,
-                        inner, threads=self.config.kernel_threads or torch.get_num_threads())
+                        inner, phase[rows], shift[rows], threads=self.config.kernel_threads or torch.get_num_threads())
                 else:
-                    na, ba, ia = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA, inner)
+                    ph, sh = phase[rows], shift[rows]
+                    na, ba, ia = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA, ph, sh,
+                                                inner)
                     nd, bd, cd, dd, idr = self._drill_fn(self.bank.flat, self._ordinal, rec_flat, self._scratch,
                                                          rows, *args, to_b[rows], r, dm, off, disks, self.h, SB,
-                                                         self.config.drill_length, self.num_preserve, rim,
+                                                         self.config.drill_length, self.num_preserve, ph, sh, rim,
                                                          self._margin, inner)
                     nk, bk = torch.cat([na, nd], dim=1), torch.cat([ba, bd], dim=1)
                     ik = torch.cat([ia, idr], dim=1) if wall else None
@@ -377,10 +380,30 @@ class Simulator:
                 can.index_copy_(0, rows, cd)
                 new_damage.index_copy_(0, rows, dd)
         K, S = self.num_ahead, self.num_back
-        out = {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S]}
+        out = {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S],
+               "phase": phase if self.config.slice_lattice else None}
         if wall:
             out["inner_bone"], out["num_inner"] = inner_bone[:, KA - K: KA + S], num_inner
         return out, new_damage
+
+    def _slice_lattice(self, tip: torch.Tensor, rot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the cylinder's slices sit: (phase float32[N] mm, shift int64[N]), see ``psp.sim.kernel``.
+
+        With ``slice_lattice`` the slices lie on the lattice w = j h of the axial coordinate
+        w = <tip, e_x> (world mm): slice 0 is lattice point j0 = floor(w / h + 1/2), the one
+        nearest the tip, at phase = w - j0 h in [-h/2, h/2) behind it, and slice k (lattice point
+        j0 - k) uses pattern (k - j0) mod P, a function of j alone. A translation along e_x
+        therefore samples every lattice slice it keeps at the same points with the same pattern,
+        which is what makes l_safe agree with the poses it predicts (docs/simulator.md, "Slice
+        lattice"). Without it: phase 0, shift 0 (slice 0 on the tip, patterns indexed from it).
+        """
+        n = tip.shape[0]
+        if not self.config.slice_lattice:
+            return (torch.zeros(n, dtype=torch.float32, device=tip.device),
+                    torch.zeros(n, dtype=torch.int64, device=tip.device))
+        w = (tip.double() * rot[..., 0].double()).sum(-1)  # float64: w is hundreds of mm, h under 1
+        j0 = torch.floor(w / self.h + 0.5)
+        return (w - j0 * self.h).float(), j0.to(torch.int64)
 
     def _measure(self, tip, rot, diameter, grid, scale, instance, record, groups):
         """Everything read off one pose: safe bool[N], penetration float[N] (mm), l_safe float[N]
@@ -394,7 +417,8 @@ class Simulator:
         ent = torch.ceil(diameter / self.h).to(torch.int64) if ib is not None else None  # one diameter
         safe = measure.is_safe_counts(nogo[:, K:], bone[:, K:], C, tef, None if ib is None else ib[:, K:], ni, ent)
         penetration = measure.cancellous_length_counts(cnt["cancellous"], C, self.h)
-        l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef, ib, ni, ent)
+        l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef, ib, ni, ent,
+                                              phase=cnt["phase"])
         a, b = self._voxel_map(grid, scale)
         tip_label = self._label_at(grid, a, b, tip)
         return safe, penetration, l_safe, tip_label, new_damage

@@ -9,8 +9,12 @@ The drill diameter d = 2 sqrt(32 / pi) = 6.383 mm has area exactly 32 mm^2, and 
 radius centred on a voxel corner (x = 10 or -5.5 +- 0.5..., z = 0) contains exactly 32 voxel
 centres (half-integer lattice points (a + 1/2, b + 1/2) with (a + 1/2)^2 + (b + 1/2)^2 <= 10.19:
 8 per quadrant: (.5,.5) (.5,1.5) (1.5,.5) (.5,2.5) (2.5,.5) (1.5,1.5) (1.5,2.5) (2.5,1.5)),
-so one voxel layer of damage is exactly 32 / 32 = 1 mm. Axial step h = 0.9 mm: the slices of a
-tip at y0 along +y sit at y0 - 0.9 k, and a slice is in a layer j when floor(y) = j.
+so one voxel layer of damage is exactly 32 / 32 = 1 mm. Axial step h = 0.9 mm. The drill points
+along +y, so its axial coordinate is w = y and the slices lie on the lattice y = 0.9 j (the
+default ``slice_lattice``): slice 0 at Y = 0.9 round(y_tip / 0.9), the lattice point nearest the
+tip, slice k at Y - 0.9 k; a slice is in a layer j when floor(y) = j. l_safe is the exact
+translation at which the nearest lattice point crosses onto the first unsafe one:
+(m - 1/2) h - phase with phase = y_tip - Y.
 Motion noise is off (unit_noise = 0), so every step moves exactly by the table's scale.
 """
 
@@ -52,16 +56,17 @@ def step(sim, state, action):
 
 def test_straight_insertion_penetration_is_the_slab_depth_crossed(world):
     sim, ref = world
-    # tip at y = 75.3: cancellous crossed 75.3 - 61 = 14.3 mm. Slices 75.3 - 0.9 k >= 61 for
-    # k = 0..15: 16 full slices, the tip slice weighted 1/2 (trapezoid rule) -> b = 15.5 * 0.9
-    # = 13.95 mm (within one step of 14.3).
+    # tip at y = 75.3: cancellous crossed 75.3 - 61 = 14.3 mm. Slice 0 at Y = 75.6 (75.3 / 0.9 =
+    # 83.67 -> 84); slices 75.6 - 0.9 k >= 61 for k = 0..16: 17 slices, slice 0 weighted 1/2
+    # (trapezoid rule) -> b = 16.5 * 0.9 = 14.85 mm (within one step of 14.3).
     _, out = place(sim, 10.0, 75.3)
-    assert out["penetration_mm"].item() == pytest.approx(13.95, abs=1e-4)
+    assert out["penetration_mm"].item() == pytest.approx(14.85, abs=1e-4)
     assert abs(out["penetration_mm"].item() - 14.3) <= H
     # the reference counts voxel centres y = 61.5 .. 74.5: 14 layers * 32 / 32 = 14 mm
     d = ref.start(0, [10.0, 75.3, 0.0], frame_from_direction(torch.tensor([0.0, 1.0, 0.0])).double().numpy())
     assert d.penetration == pytest.approx(14.0)
-    # nearly through: slices in [61, 99) from a tip at 98.3: k = 0..41 -> 41.5 * 0.9 = 37.35 (crossed 37.3)
+    # nearly through: a tip at 98.3 has Y = 98.1 (109.2 -> 109), slices in [61, 99): k = 0..41
+    # -> 41.5 * 0.9 = 37.35 (crossed 37.3)
     _, out = place(sim, 10.0, 98.3)
     assert out["penetration_mm"].item() == pytest.approx(37.35, abs=1e-4)
 
@@ -94,16 +99,22 @@ def test_touching_no_go_costs_one(world):
     d = ref.start(1, [-5.5, 70.3, 0.0], frame_from_direction(torch.tensor([0.0, 1.0, 0.0])).double().numpy())
     assert d.cost == 1.0
     # approaching it from the muscle at y = 50.3: the no-go starts at y = 60, 9.7 mm ahead.
-    # The tip slice reaches it for 50.3 + 0.9 m >= 60, m = 11: l_safe = 9.9 in (9.7 - h, 9.7 + h]
+    # Y = 50.4 (phase -0.1); slice 0 reaches it for 50.4 + 0.9 m >= 60, m = 11: l_safe =
+    # 10.5 * 0.9 + 0.1 = 9.55 in (9.7 - h, 9.7 + h]: the tip at 59.85 rounds to Y = 60.3
     _, out = place(sim, -5.5, 50.3, instance=1)
-    assert out["safe_distance"].item() == pytest.approx(9.9, abs=1e-4)
+    assert out["safe_distance"].item() == pytest.approx(9.55, abs=1e-4)
+    # exact for the simulator's own judgement of the translated drill
+    _, out = place(sim, -5.5, 50.3 + 9.55 - 0.01, instance=1)
+    assert out["cost"].item() == 0.0 and out["safe_distance"].item() == pytest.approx(0.01, abs=1e-4)
+    _, out = place(sim, -5.5, 50.3 + 9.55 + 0.01, instance=1)
+    assert out["cost"].item() == 1.0 and out["safe_distance"].item() == 0.0
 
 
 def test_breaking_through_the_far_cortex(world):
     sim, _ = world
     # from the muscle (y = 50.3) straight forward: soft steps of 4 mm to 62.3, then cancellous
-    # steps of 2 mm to 98.3 (j = 98, last cancellous layer), then one more step to 100.3 where
-    # the tip slice has left the bone (j = 100 is free tissue) while the shaft is in bone.
+    # steps of 2 mm to 98.3 (j = 98, last cancellous layer), then soft steps of 4 mm once the tip
+    # is in the free tissue beyond the cortex (j >= 100).
     state, out = place(sim, 10.0, 50.3)
     ys = [50.3]
     while ys[-1] < 98.0:
@@ -112,30 +123,53 @@ def test_breaking_through_the_far_cortex(world):
         assert out["cost"].item() == 0.0
     assert ys[:4] == pytest.approx([50.3, 54.3, 58.3, 62.3], abs=1e-4)
     assert ys[-1] == pytest.approx(98.3, abs=1e-4)
-    # the step before: analytic distance to the exit face y = 100 is 1.7 mm; the first slice
-    # translation that leaves bone is m = 2 (98.3 + 1.8 >= 100): l_safe = 1.8 in [1.7, 1.7 + h)
+    # the analytic distance to the exit face y = 100 is 1.7 mm. Y = 98.1 (phase 0.2); slice 0 has
+    # left the bone from m = 3 (98.1 + 2.7 = 100.8; m = 2 gives 99.9, the cortex): l_safe =
+    # 2.5 * 0.9 - 0.2 = 2.05, reached when the tip rounds to Y = 100.8, at y = 100.35
     l_before = out["safe_distance"].item()
-    assert l_before == pytest.approx(1.8, abs=1e-4)
-    assert 1.7 <= l_before < 1.7 + H
+    assert l_before == pytest.approx(2.05, abs=1e-4)
+    assert 1.7 - H / 2 <= l_before <= 1.7 + H / 2
     b_before = out["penetration_mm"].item()
-    assert b_before == pytest.approx(37.35, abs=1e-4)  # slices k = 0..41 in [61, 99), tip slice halved
+    assert b_before == pytest.approx(37.35, abs=1e-4)  # slices k = 0..41 in [61, 99), slice 0 halved
+    # one cancellous step to 100.3: the tip has crossed the face by 0.3 mm, but slice 0 (Y = 99.9)
+    # is still in the cortex: safe, 0.05 mm from unsafe. Cancellous slices k = 2..43 (98.1 ..
+    # 61.2), none at an end: b = 42 * 0.9 = 37.8, r_bone = 0.45
     state, out = step(sim, state, FWD)
     assert state.tip[0, 1].item() == pytest.approx(100.3, abs=1e-4)
-    assert out["cost"].item() == 1.0 and out["safe_distance"].item() == 0.0
-    # now slices k = 2..43 (98.5 .. 61.6) are cancellous, none at an end: b = 42 * 0.9 = 37.8, so
-    # r_bone = 37.8 - 37.35 = 0.45; r_enter = -(1 - c_prev) * c * sum(r_bone) = -37.8 (b went
-    # 0 -> 37.8 on the target side); r_recover = -1 (forward while unsafe)
+    assert out["cost"].item() == 0.0 and out["safe_distance"].item() == pytest.approx(0.05, abs=1e-4)
     assert out["penetration_mm"].item() == pytest.approx(37.8, abs=1e-4)
     assert out["r_bone"].item() == pytest.approx(0.45, abs=1e-4)
+    # the tip is in free tissue: a soft step of 4 mm to 104.3, Y = 104.4, slice 0 out of bone while
+    # the shaft is in it: broken through. Cancellous slices k = 7..48: b = 37.8 again, r_bone = 0;
+    # r_enter = -(1 - c_prev) * c * sum(r_bone) = -37.8 (b went 0 -> 37.8 on the target side);
+    # r_recover = -1 (forward while unsafe)
+    state, out = step(sim, state, FWD)
+    assert state.tip[0, 1].item() == pytest.approx(104.3, abs=1e-4)
+    assert out["cost"].item() == 1.0 and out["safe_distance"].item() == 0.0
+    assert out["penetration_mm"].item() == pytest.approx(37.8, abs=1e-4)
+    assert out["r_bone"].item() == pytest.approx(0.0, abs=1e-4)
     assert out["r_enter"].item() == pytest.approx(-37.8, abs=1e-3)
     assert out["r_recover"].item() == -1.0
-    # r = 1.0 * 0.45 + 0.01 * 0 + 0.4 * (-37.8) + 2.0 * (-1) = -16.67
-    assert out["reward"].item() == pytest.approx(-16.67, abs=1e-3)
-    # backing out (the tip is in free tissue: 4 mm back to 96.3) is safe again: no r_enter, no r_recover
+    # r = 1.0 * 0 + 0.01 * 0 + 0.4 * (-37.8) + 2.0 * (-1) = -17.12
+    assert out["reward"].item() == pytest.approx(-17.12, abs=1e-3)
+    # backing out (free tissue: 4 mm back to 100.3, slice 0 in the cortex) is safe again: no
+    # r_enter, no r_recover; b = 37.8 as computed above
     state, out = step(sim, state, BACK)
+    assert state.tip[0, 1].item() == pytest.approx(100.3, abs=1e-4)
     assert out["cost"].item() == 0.0 and out["r_enter"].item() == 0.0 and out["r_recover"].item() == 0.0
-    # slices k = 0..39 in [61, 99), tip halved: 39.5 * 0.9 = 35.55
-    assert out["r_bone"].item() == pytest.approx(35.55 - 37.8, abs=1e-3)
+    assert out["r_bone"].item() == pytest.approx(0.0, abs=1e-3)
+
+
+def test_tip_indexed_slices_without_the_lattice():
+    # slice_lattice=False: slice 0 on the tip, slices at y_tip - 0.9 k. Tip 75.3: slices >= 61 for
+    # k = 0..15: 15.5 * 0.9 = 13.95 mm. From 50.3 toward the no-go face y = 60: the tip slice
+    # reaches it for 50.3 + 0.9 m >= 60, m = 11: l_safe = 11 * 0.9 = 9.9 (in (9.7, 9.7 + h]).
+    inst = slab_anatomy(d_mm=D, nogo_center_x=-12.0, nogo_radius=4.0)
+    sim = Simulator(inst, SimConfig(observation=False, slice_lattice=False))
+    _, out = place(sim, 10.0, 75.3)
+    assert out["penetration_mm"].item() == pytest.approx(13.95, abs=1e-4)
+    _, out = place(sim, -5.5, 50.3, instance=1)
+    assert out["safe_distance"].item() == pytest.approx(9.9, abs=1e-4)
 
 
 def test_r_recover_pays_backing_out_of_an_unsafe_state(world):
@@ -175,8 +209,8 @@ def test_wall_breach_rule():
     # 15 mm of bone behind the first tip (> one diameter 6.4 mm): breach; 3 mm behind the second: entry, not yet
     assert c == [1.0, 0.0, 0.0]
     # the second drill breaches once its bone segment exceeds the entry allowance of ceil(6.38 / 0.9) = 8
-    # slices: its bone entry is slice k = 3 (63.3 - 2.7 = 60.6 >= 60), so translated by m slices the
-    # stretch [-m, 3 - 8] is non-empty from m = 5: l_safe = 5 * 0.9 = 4.5
-    assert ls[1] == pytest.approx(4.5, abs=1e-4)
+    # slices: slice 0 at Y = 63.0 (phase 0.3), its bone entry is slice k = 3 (63.0 - 2.7 = 60.3 >= 60),
+    # so translated by m slices the stretch [-m, 3 - 8] is non-empty from m = 5: l_safe = 4.5 * 0.9 - 0.3
+    assert ls[1] == pytest.approx(3.75, abs=1e-4)
     c, _ = cost(wall_breach=True, wall_tolerance=2.0)
     assert c == [0.0, 0.0, 0.0]
