@@ -22,3 +22,16 @@ def test_sim_benchmark_rows(capsys):
 def test_unknown_benchmark_is_refused(capsys):
     assert bench_main(["simulator"]) == 2
     assert "unknown benchmark 'simulator'" in capsys.readouterr().err
+
+
+def test_lsafe_benchmark_rows(capsys):
+    # Duke L3 (2 instances x 17 probes), a coarse sweep: with the slice lattice no probe turns
+    # unsafe before its reported safe distance
+    argv = ["lsafe", "--json", "--levels", "L3", "--before", "20", "--step", "0.5", "--l-max", "30"]
+    assert bench_main(argv) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["lattice"] for r in rows] == [True, False]
+    for r in rows:
+        assert {"lattice", "h", "probes", "early", "worst_early_mm", "late", "mean_abs_mm"} <= set(r)
+        assert 0 < r["probes"] <= 34
+    assert rows[0]["early"] == 0 and rows[0]["worst_early_mm"] == 0.0

@@ -22,9 +22,10 @@ actions with the same motion noise fed to both. Tolerances and why:
   per voxel face at 1.25 samples per spacing): 2.5 % of a pose's voxels on average (asserted
   < 4 % over the slow test), up to 11 % for a small set (166 voxels, the drill just inside the
   muscle): per pose <= 15 % + 3 voxels.
-- l_safe: the simulator tries translations by whole slices (h), the reference marches in
-  h / 4: |difference| <= h, except near a tie, where the sim must lie within one step of
-  the range the reference spans with the radii moved as for the cost.
+- l_safe: the simulator tries translations by whole slices (h) of its slice lattice, whose
+  slice 0 lies up to h / 2 ahead of or behind the tip; the reference marches in h / 4:
+  |difference| <= 1.5 h, except near a tie, where the sim must lie within 1.5 h of the range
+  the reference spans with the radii moved as for the cost.
 - observation: identical grids (the reference bins the same noisy points in float64).
 """
 
@@ -48,9 +49,10 @@ def check_rows(rows, tally=None):
         assert not (sv - rv), f"simulator marked voxels the reference does not: {len(sv - rv)}"
         assert len(rv - sv) <= 0.15 * len(rv) + 3, (len(rv - sv), len(rv))
         ls, lr = r["lsafe"]
-        if abs(ls - lr) > h:
-            lo = min(r["lsafe_bracket"] + (lr,)) - h
-            hi = max(r["lsafe_bracket"] + (lr,)) + h
+        tol = 1.5 * h  # whole slices (h) of a lattice whose slice 0 is within h / 2 of the tip
+        if abs(ls - lr) > tol:
+            lo = min(r["lsafe_bracket"] + (lr,)) - tol
+            hi = max(r["lsafe_bracket"] + (lr,)) + tol
             assert lo <= ls <= hi, r
         if "obs_diff" in r:
             assert r["obs_diff"] == 0, r
