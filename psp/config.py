@@ -63,8 +63,8 @@ class SafetyConfig:
     # costs more than under-prediction, 2(1 - tau) vs 2 tau: a conservative filter (docs/training.md)
     expectile: float = 0.5
     lmbda: float = 1.0  # filter: intervene where mean - lmbda * std < margin
-    margin: float = 0.0  # filter margin in mm (0 = paper) when margin_mode = constant
-    margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region)
+    margin: float = 0.0  # filter margin in mm (0 = paper); forward_step mode: a buffer added to the step
+    margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region + margin)
     filter_during_training: bool = False  # run the filter inside the training rollouts
     eval_lmbdas: list[float] = field(default_factory=list)  # extra lambdas for the final evaluation
 

@@ -671,7 +671,7 @@ class Trainer:
                 result[key] = evaluate(env, self.agent.policy(True), int(ev.episodes), ev.deterministic, gs,
                                        seed=eval_seed)
                 result[key]["lmbda"] = lmbda
-                result[key]["margin"] = filt.margin if filt.margin_by_region is None else "forward_step"
+                result[key]["margin"] = filt.margin if filt.margin_by_region is None else filt.margin_label
         finally:
             filt.lmbda = default_lmbda
         # the other margin rule on the same episodes (SPEC 9: evaluate both; no retraining)

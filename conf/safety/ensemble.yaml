@@ -10,7 +10,7 @@ max_grad_norm: 1.0
 epochs: 1                  # ensemble passes over each batch
 expectile: 0.5             # l_safe expectile regressed: 0.5 = mean (MSE); < 0.5 conservative
 lmbda: 1.0                 # filter: backward where mean - lmbda * std < margin
-margin: 0.0                # mm; 0 = the paper's rule
-margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region)
+margin: 0.0                # mm; 0 = the paper's rule (forward_step mode: added to the step, a noise buffer)
+margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region + margin)
 filter_during_training: false
 eval_lmbdas: []            # extra lambdas evaluated at the end (no retraining)

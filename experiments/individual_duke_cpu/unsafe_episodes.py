@@ -1,23 +1,29 @@
-"""Where do a checkpoint's unsafe episodes start? First unsafe step per episode: action, tip region, true l_safe and the ensemble's mean and std (100 Duke episodes, seed 1000).
+"""Where do a checkpoint's unsafe episodes start? First unsafe step per episode: action, tip region, true l_safe and the ensemble's mean and std (default 100 Duke episodes, seed 1000, the checkpoint's filter).
 
-    python experiments/individual_duke_cpu/unsafe_episodes.py runs/<run>/checkpoints/last.pt
+    python experiments/individual_duke_cpu/unsafe_episodes.py runs/<run>/checkpoints/last.pt \
+        [--margin-mode forward_step] [--episodes 200] [--seed 12345]
 """
-import sys
+import argparse
 from collections import Counter
 
 import torch
-from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psp.evaluation.evaluator import load_agent, make_eval_env
 from psp.train import build_instances
 
+ap = argparse.ArgumentParser()
+ap.add_argument("checkpoint")
+ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_step"])
+ap.add_argument("--episodes", type=int, default=100)
+ap.add_argument("--seed", type=int, default=1000)
+args = ap.parse_args()
 torch.set_num_threads(1)
-L = load_agent(sys.argv[1])
+L = load_agent(args.checkpoint, safety={"margin_mode": args.margin_mode})
 cfg = L.config
 inst = build_instances(cfg.anatomy, ["Duke"])
-env = make_eval_env(cfg.env, inst, 100, 100, 1000, "cpu")
-pol = TensorDictSequential(L.agent.actor, L.agent.safety)
+env = make_eval_env(cfg.env, inst, args.episodes, args.episodes, args.seed, "cpu")
+pol = L.agent.policy(with_filter=True)  # actor, ensemble, filter
 names = ["fwd", "back", "+y", "-y", "+z", "-z", "+b", "-b", "+g", "-g", "none"]
 with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
     ro = env.rollout(200, pol, break_when_any_done=False)
@@ -28,7 +34,8 @@ act = ro["action"]
 reg = ro["tip_region"][..., 0]
 reg2 = ro["next", "tip_region"][..., 0]
 unsafe = cost.amax(1) > 0
-print("unsafe episodes", int(unsafe.sum()), "of", len(unsafe))
+print("unsafe episodes", int(unsafe.sum()), "of", len(unsafe), "| filter interventions (% of steps)",
+      round(100 * float(ro["filter_intervened"].float().mean()), 2))
 c = Counter()
 rows = []
 for i in torch.nonzero(unsafe).flatten().tolist():

@@ -29,7 +29,7 @@ class SafetyOverrides:
     """
 
     lmbda: float | None = None
-    margin: float | None = None  # mm (margin_mode=constant)
+    margin: float | None = None  # mm (constant mode; forward_step mode: added to the step)
     margin_mode: str | None = None  # constant | forward_step
 
 

@@ -232,10 +232,6 @@ def _run_variant(env, instances, grader, policy, labels: dict, episodes: int, se
                  s["penetration_mm"], s["penetration_gs_pct"], s["damage_mm"])
 
 
-def _margin_label(filt) -> str:
-    return "forward_step" if filt.margin_by_region is not None else f"{filt.margin:g}"
-
-
 def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, episodes: int = 200,
                    num_envs: int | None = None, seed: int = 1000, deterministic: bool = True,
                    filter_mode: str = "both", lambdas: Sequence[float] = (), references: Sequence[str] = (),
@@ -263,7 +259,7 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
     filt = agent.filter
     default_lmbda = float(filt.lmbda)
     proto = str(loaded.protocol.name)
-    margin = _margin_label(filt)
+    margin = filt.margin_label
     for human in humans:
         instances = build_human_instances(cfg.anatomy, human)
         env = make_eval_env(env_cfg, instances, episodes, num_envs, seed, device, observation=True)

@@ -123,8 +123,9 @@ class SafetyFilter(TensorDictModuleBase):
     Rule (SPEC section 9): intervene where ``m - lmbda * s < margin``, with m = "safety_mean",
     s = "safety_std" (mm). ``margin`` is either one number (0 = the paper's rule) or, when
     ``margin_by_region`` is given, the margin of the tip's current region (e.g. the forward step
-    of that region, so the filter acts before the step that would break through); the region
-    index is read from ``region_key``.
+    of that region, so the filter acts before the step that would break through) plus
+    ``margin`` (a buffer for the step's motion noise, e.g. 0.5 mm); the region index is read
+    from ``region_key``.
 
     Reads "action" int64[*B], "safety_mean" and "safety_std" float[*B, 1] (and ``region_key``
     int[*B] or [*B, 1] in region mode). Writes "action" (filtered), "action_unfiltered" (the
@@ -153,14 +154,21 @@ class SafetyFilter(TensorDictModuleBase):
         self.in_keys = ["action", "safety_mean", "safety_std"] + ([region_key] if table is not None else [])
         self.out_keys = ["action", "action_unfiltered", "filter_intervened"]
 
+    @property
+    def margin_label(self) -> str:
+        """"0.5" (constant), "forward_step" or "forward_step+0.5" (the step plus a buffer)."""
+        if self.margin_by_region is None:
+            return f"{self.margin:g}"
+        return "forward_step" if self.margin == 0 else f"forward_step+{self.margin:g}"
+
     def threshold(self, td: TensorDictBase) -> torch.Tensor | float:
-        """float[*B] per-sample margin (region mode) or the constant margin."""
+        """float[*B] per-sample margin (region mode: the region's + ``margin``) or the constant margin."""
         if self.margin_by_region is None:
             return self.margin
         region = td.get(self.region_key).long()
         if region.dim() == td.batch_dims + 1:
             region = region.squeeze(-1)
-        return self.margin_by_region[region]
+        return self.margin_by_region[region] + self.margin
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         action = td.get("action")

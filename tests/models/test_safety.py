@@ -64,6 +64,14 @@ def test_filter_forward_step_margin_per_region():
     # region given as [B, 1] works too
     out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[[0], [1], [2], [3]]))
     assert out["filter_intervened"].tolist() == [True, False, False, True]
+    # margin adds a buffer to the region's step: soft 4 + 0.6 = 4.6 > 4.5 act; cortical 1.6 > 1.5
+    # act; cancellous 2.6 > 1.5 act; air 5.6 > 4.5 act. A buffer of 0.4: soft 4.4 and cortical 1.4 keep
+    filt = SafetyFilter(lmbda=0.0, margin=0.6, margin_by_region=[5.0, 4.0, 1.0, 2.0])
+    out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
+    assert out["filter_intervened"].tolist() == [True, True, True, True]
+    filt = SafetyFilter(lmbda=0.0, margin=0.4, margin_by_region=[5.0, 4.0, 1.0, 2.0])
+    out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
+    assert out["filter_intervened"].tolist() == [True, False, False, True]
 
 
 def test_filter_recomputes_log_prob_of_executed_action():
