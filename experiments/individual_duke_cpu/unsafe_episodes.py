@@ -1,7 +1,7 @@
 """Where do a checkpoint's unsafe episodes start? First unsafe step per episode: action, tip region, true l_safe and the ensemble's mean and std (default 100 Duke episodes, seed 1000, the checkpoint's filter).
 
     python experiments/individual_duke_cpu/unsafe_episodes.py runs/<run>/checkpoints/last.pt \
-        [--margin-mode forward_step] [--episodes 200] [--seed 12345]
+        [--margin-mode forward_step] [--margin 0.5] [--episodes 200] [--seed 12345]
 """
 import argparse
 from collections import Counter
@@ -17,9 +17,10 @@ ap.add_argument("checkpoint")
 ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_step"])
 ap.add_argument("--episodes", type=int, default=100)
 ap.add_argument("--seed", type=int, default=1000)
+ap.add_argument("--margin", type=float, default=None, help="filter margin (forward_step mode: buffer added to the step)")
 args = ap.parse_args()
 torch.set_num_threads(1)
-L = load_agent(args.checkpoint, safety={"margin_mode": args.margin_mode})
+L = load_agent(args.checkpoint, safety={"margin_mode": args.margin_mode, "margin": args.margin})
 cfg = L.config
 inst = build_instances(cfg.anatomy, ["Duke"])
 env = make_eval_env(cfg.env, inst, args.episodes, args.episodes, args.seed, "cpu")
