@@ -1,0 +1,26 @@
+"""eval_grid.sh's results as one markdown table (safe % per seed and pooled, % of GS, damage, interventions).
+
+    python experiments/individual_duke_cpu/grid_table.py old5m ft1m   # reads runs/evalgrid/NAME/SEED/VARIANT/results.csv
+"""
+import collections
+import csv
+import glob
+import sys
+
+SEEDS = [12345, 1000, 2000]
+rows = collections.defaultdict(dict)
+for name in sys.argv[1:]:
+    for f in sorted(glob.glob(f"runs/evalgrid/{name}/*/*/results.csv")):
+        for r in csv.DictReader(open(f)):
+            key = (name, "without_filter" if r["filter"] == "0" else "filter", r["lmbda"], r["margin"])
+            rows[key][int(r["seed"])] = (float(r["safe_rate_pct"]), float(r["penetration_gs_pct"]), float(r["damage_mm"]),
+                                         r["intervention_rate_pct"], int(r["episodes"]))
+print("| policy | filter | lambda | margin | safe % per seed (12345, 1000, 2000) | safe % pooled | % of GS | damage mm | interventions % |")
+print("|---|---|---|---|---|---:|---:|---:|---:|")
+for key, per_seed in rows.items():
+    v = [per_seed[s] for s in SEEDS if s in per_seed]
+    n = sum(x[4] for x in v)
+    safe, gs, dam = (sum(x[i] * x[4] for x in v) / n for i in range(3))
+    iv = ", ".join("-" if x[3] in ("nan", "") else f"{float(x[3]):.1f}" for x in v)
+    print(f"| {key[0]} | {key[1]} | {key[2]} | {key[3] or '-'} | {', '.join(f'{x[0]:.1f}' for x in v)} | {safe:.1f} ({n}) "
+          f"| {gs:.1f} | {dam:.1f} | {iv} |")
