@@ -54,6 +54,9 @@ class SafetyConfig:
     hidden: list[int] = field(default_factory=lambda: [128, 128])  # hidden widths of every head
     activation: str = "elu"
     share_encoder: bool = False  # read the actor's CNN features (detached) instead of an own CNN
+    # one own CNN per head (a deep ensemble): the heads share nothing, so their spread can grow on
+    # inputs unlike the training data; K times the ensemble's CNN work (docs/training.md)
+    independent_encoders: bool = False
     encoder: EncoderConfig | None = None  # architecture of the own CNN; null = model.encoder's
     scale_mm: float = 100.0  # output scale of the heads; set to the env's l_max
     lr: float = 3e-4  # Adam learning rate of the ensemble's own optimiser

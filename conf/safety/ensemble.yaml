@@ -3,6 +3,7 @@ num_heads: 5
 hidden: [128, 128]
 activation: elu
 share_encoder: false       # true: read the actor's CNN features (detached)
+independent_encoders: false  # true: one own CNN per head (a deep ensemble, K x the CNN work)
 encoder: null              # own CNN's architecture; null = the same as model.encoder
 scale_mm: 100.0            # heads predict l_safe / scale_mm; = env l_max
 lr: 3.0e-4

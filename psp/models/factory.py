@@ -93,10 +93,16 @@ def make_agent(
         obs_key=obs_key,
         action_prior=None if model.action_prior is None else list(model.action_prior),
     )
+    independent = bool(getattr(safety, "independent_encoders", False))
+    if safety.share_encoder and independent:
+        raise ValueError("safety.share_encoder=true and safety.independent_encoders=true exclude each other: "
+                         "per-head encoders are the ensemble's own CNNs")
+    own = _as_kwargs(safety.encoder) if safety.encoder is not None else enc_kwargs
     if safety.share_encoder:
         encoder = ac.encoder  # the actor's GridEncoder (features detached)
+    elif independent:
+        encoder = [GridEncoder(grid_shape, **own) for _ in range(int(safety.num_heads))]
     else:
-        own = _as_kwargs(safety.encoder) if safety.encoder is not None else enc_kwargs
         encoder = GridEncoder(grid_shape, **own)
     ensemble = SafetyEnsemble(
         encoder,

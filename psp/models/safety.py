@@ -45,7 +45,9 @@ class SafetyEnsemble(nn.Module):
 
     Args:
         encoder: the CNN feature extractor (its own by default; when it is the actor's encoder,
-            pass ``detach_features=True`` so the safety loss does not train the actor).
+            pass ``detach_features=True`` so the safety loss does not train the actor), or a
+            sequence of K encoders, one per head (a deep ensemble: the members share nothing, so
+            they can disagree on inputs unlike their training data, at K times the CNN work).
         num_heads: K, ensemble members.
         hidden: hidden widths of every head.
         activation: activation of the heads.
@@ -56,7 +58,7 @@ class SafetyEnsemble(nn.Module):
 
     def __init__(
         self,
-        encoder: GridEncoder,
+        encoder: GridEncoder | Sequence[GridEncoder],
         num_heads: int = 5,
         hidden: Sequence[int] = (128,),
         activation: str = "elu",
@@ -66,13 +68,21 @@ class SafetyEnsemble(nn.Module):
         super().__init__()
         if num_heads < 2:
             raise ValueError(f"the safety ensemble needs num_heads >= 2 for a spread, got {num_heads}")
-        self.encoder = encoder
+        if not isinstance(encoder, (list, tuple, nn.ModuleList)):
+            self.encoder, self.encoders, first = encoder, None, encoder
+        else:
+            if len(encoder) != num_heads:
+                raise ValueError(f"one encoder per head: got {len(encoder)} encoders for {num_heads} heads")
+            if detach_features:
+                raise ValueError("per-head encoders are the ensemble's own: detach_features must be False")
+            self.encoder, self.encoders, first = None, nn.ModuleList(encoder), encoder[0]
+        self.feature_dim = first.feature_dim
         self.num_heads = int(num_heads)
         self.scale_mm = float(scale_mm)
         self.detach_features = bool(detach_features)
         act = activation_class(activation)
         layers: list[nn.Module] = []
-        d = encoder.feature_dim
+        d = self.feature_dim
         for h in hidden:
             layers += [EnsembleLinear(num_heads, d, int(h)), act()]
             d = int(h)
@@ -82,9 +92,12 @@ class SafetyEnsemble(nn.Module):
     def predict(self, obs: torch.Tensor) -> torch.Tensor:
         """uint8[*B, X, Y, Z] -> float[*B, K] l_safe predictions of every head, mm."""
         batch = obs.shape[:-3]
-        feat = self.encoder(obs).reshape(-1, self.encoder.feature_dim)
-        if self.detach_features:
-            feat = feat.detach()
+        if self.encoders is None:
+            feat = self.encoder(obs).reshape(-1, self.feature_dim)  # [B', F], shared by the heads
+            if self.detach_features:
+                feat = feat.detach()
+        else:  # [K, B', F]: head k reads its own encoder's features
+            feat = torch.stack([enc(obs).reshape(-1, self.feature_dim) for enc in self.encoders])
         pred = self.heads(feat).squeeze(-1)  # [K, B']
         return (pred.transpose(0, 1) * self.scale_mm).reshape(*batch, self.num_heads)
 

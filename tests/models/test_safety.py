@@ -106,6 +106,29 @@ def test_ensemble_own_or_shared_encoder():
     assert all(p.grad is not None for p in shared.ensemble.heads.parameters())
 
 
+def test_ensemble_with_one_encoder_per_head():
+    torch.manual_seed(0)
+    agent = make_agent(GRID, _model(), SafetyConfig(num_heads=3, independent_encoders=True))
+    ens = agent.ensemble
+    assert ens.encoder is None and len(ens.encoders) == 3
+    assert len({id(e) for e in ens.encoders}) == 3
+    obs = torch.randint(0, 3, (4, *GRID), dtype=torch.uint8)
+    pred = ens.predict(obs)
+    assert pred.shape == (4, 3)
+    # head k is head k of the stacked layers applied to encoder k's features, nothing else
+    for k in range(3):
+        x = ens.encoders[k](obs)
+        for layer in ens.heads:
+            x = x @ layer.weight[k] + layer.bias[k] if isinstance(layer, EnsembleLinear) else layer(x)
+        assert torch.allclose(pred[:, k], x.squeeze(-1) * ens.scale_mm, atol=1e-4)
+    # a loss on head 0 reaches encoder 0 only (the others get zero gradients through the stack)
+    ens.predict(obs)[:, 0].sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in ens.encoders[0].parameters())
+    assert all(p.grad is None or not p.grad.any() for e in ens.encoders[1:] for p in e.parameters())
+    with pytest.raises(ValueError, match="exclude each other"):
+        make_agent(GRID, _model(), SafetyConfig(share_encoder=True, independent_encoders=True))
+
+
 def test_ensemble_linear_members_are_independent():
     torch.manual_seed(0)
     lin = EnsembleLinear(3, 4, 2)
