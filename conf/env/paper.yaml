@@ -8,7 +8,7 @@ drill_length: 200.0        # L, mm behind the tip
 axial_step: null           # null = axial_step_ratio * grid spacing
 axial_step_ratio: 0.9      # 0.9 mm slices on the 1 mm grid
 disk_density: 1.25         # cross-section points per grid spacing (same as the GS planner)
-disk_patterns: 8           # slice k uses the disk turned by k * 0.618 turns
+disk_patterns: 8           # slice k (lattice point j0 - k) uses the disk turned by (k - j0) * 0.618 turns
 slice_lattice: true        # slices on a lattice fixed along the drill axis: l_safe exact for moves along it
 # safety (SPEC 5)
 l_max: 100.0

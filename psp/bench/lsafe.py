@@ -49,22 +49,33 @@ def probe_poses(sim: Simulator, before: float) -> tuple[torch.Tensor, torch.Tens
     return torch.stack(tips), torch.stack(rots), torch.tensor(inst)
 
 
-def probe(instances, lattice: bool, before: float, step: float, l_max: float) -> dict:
-    sim = Simulator(instances, preset_config("off", slice_lattice=lattice, l_max=l_max))
-    tip, rot, inst = probe_poses(sim, before)
+def first_unsafe_translation(sim: Simulator, tip: torch.Tensor, rot: torch.Tensor, instance: torch.Tensor,
+                             deltas: torch.Tensor, max_drills: int = 8192) -> torch.Tensor:
+    """float[M] mm: the smallest of ``deltas`` (float[D], increasing) at which the drill translated
+    along its own axis e_x is unsafe by the simulator's own verdict (inf where none is).
+
+    tip float[M, 3], rot float[M, 3, 3], instance int64[M]; the M x D translated drills are
+    reset in batches of at most ``max_drills``.
+    """
     g = torch.Generator().manual_seed(0)
-    _, out = sim.initial_state(tip.shape[0], g, instance=inst, tip=tip, rot=rot)
-    ls, safe = out["safe_distance"], out["cost"] == 0
-    deltas = torch.arange(step, l_max + 1e-6, step)
     m = len(deltas)
-    first = torch.full_like(ls, float("inf"))
-    for rows in torch.arange(tip.shape[0]).split(max(1, 8192 // m)):  # bounded batches of translated drills
+    first = torch.full((tip.shape[0],), float("inf"))
+    for rows in torch.arange(tip.shape[0]).split(max(1, max_drills // m)):
         n = len(rows)
         moved = (tip[rows, None] + deltas[None, :, None] * rot[rows, None, :, 0]).reshape(-1, 3)
-        _, o = sim.initial_state(n * m, g, instance=inst[rows].repeat_interleave(m), tip=moved,
+        _, o = sim.initial_state(n * m, g, instance=instance[rows].repeat_interleave(m), tip=moved,
                                  rot=rot[rows, None].expand(n, m, 3, 3).reshape(-1, 3, 3))
         unsafe = o["cost"].view(n, m) > 0
         first[rows] = torch.where(unsafe.any(1), deltas[unsafe.int().argmax(1)], first[rows])
+    return first
+
+
+def probe(instances, lattice: bool, before: float, step: float, l_max: float) -> dict:
+    sim = Simulator(instances, preset_config("off", slice_lattice=lattice, l_max=l_max))
+    tip, rot, inst = probe_poses(sim, before)
+    _, out = sim.initial_state(tip.shape[0], torch.Generator().manual_seed(0), instance=inst, tip=tip, rot=rot)
+    ls, safe = out["safe_distance"], out["cost"] == 0
+    first = first_unsafe_translation(sim, tip, rot, inst, torch.arange(step, l_max + 1e-6, step))
     keep = safe & ((ls < l_max) | torch.isfinite(first))
     tol = 0.02 if lattice else sim.h
     err = first[keep] - ls[keep]

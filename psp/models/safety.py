@@ -75,6 +75,8 @@ class SafetyEnsemble(nn.Module):
                 raise ValueError(f"one encoder per head: got {len(encoder)} encoders for {num_heads} heads")
             if detach_features:
                 raise ValueError("per-head encoders are the ensemble's own: detach_features must be False")
+            if len({e.feature_dim for e in encoder}) != 1:
+                raise ValueError(f"per-head encoders need one feature_dim, got {[e.feature_dim for e in encoder]}")
             self.encoder, self.encoders, first = None, nn.ModuleList(encoder), encoder[0]
         self.feature_dim = first.feature_dim
         self.num_heads = int(num_heads)
@@ -172,7 +174,7 @@ class SafetyFilter(TensorDictModuleBase):
         """"0.5" (constant), "forward_step" or "forward_step+0.5" (the step plus a buffer)."""
         if self.margin_by_region is None:
             return f"{self.margin:g}"
-        return "forward_step" if self.margin == 0 else f"forward_step+{self.margin:g}"
+        return "forward_step" if self.margin == 0 else f"forward_step{self.margin:+g}"
 
     def threshold(self, td: TensorDictBase) -> torch.Tensor | float:
         """float[*B] per-sample margin (region mode: the region's + ``margin``) or the constant margin."""

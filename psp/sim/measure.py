@@ -90,8 +90,9 @@ def is_safe_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int | torch
 def _trapezoid(frac: torch.Tensor, axial_step: float) -> torch.Tensor:
     """step * (f_0 / 2 + f_1 + ... + f_(S-2) + f_(S-1) / 2): the trapezoid rule over [0, (S-1) step].
 
-    Slice 0 sits on the tip and stands for only the half step behind it; counting it whole
-    would add step / 2 of tissue ahead of the tip.
+    Slice 0, the drill's front (on the tip, or within step / 2 of it on the slice lattice),
+    stands for only the half step behind it; counting it whole would add step / 2 of tissue
+    ahead of the front.
     """
     total = frac.sum(dim=-1)
     if frac.shape[-1] > 1:
@@ -113,9 +114,10 @@ def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int |
 
     Translating the drill forward by m slices (m = 0..K) makes slices [-m, S-1-m] its
     cylinder and slice -m its tip. unsafe(m) = no-go in those slices, or bone in
-    [-m+1, S-1-m] while slice -m has left bone (the ``is_safe_counts`` rule). Returns
-    float[N] mm: min(h * first unsafe m, l_max); 0 when the current pose (m = 0) is unsafe,
-    l_max when no m <= K is unsafe. The true threshold lies in (l_safe - h, l_safe].
+    [-m+1, S-1-m] while slice -m has left bone (the ``is_safe_counts`` rule). Without
+    ``phase`` (slice 0 on the tip) returns float[N] mm: min(h * first unsafe m, l_max); 0 when
+    the current pose (m = 0) is unsafe, l_max when no m <= K is unsafe; the threshold then lies
+    in (l_safe - h, l_safe] where contacts do not flicker.
 
     With ``phase`` (float[N] mm: slices on the axis lattice, slice k at k h + phase behind the
     tip, |phase| <= h / 2, ``Simulator._slice_lattice``) the drill translated by delta is the

@@ -4,8 +4,9 @@ For random slab worlds and poses (anywhere, grazing the no-go, near the far cort
 30 degrees; anatomy scaling; with and without the wall-breach rule; both cylinder kernels) the
 simulator's own verdict on the drill translated along e_x must flip exactly at l_safe: safe at
 l_safe - eps, unsafe at l_safe + eps (eps = 0.02 mm, well under h / 2 and well above float
-rounding of the axial coordinate). Without the lattice the same check fails on grazing contacts,
-which is why the lattice exists (docs/simulator.md, "Slice lattice").
+rounding of the axial coordinate), and no translation on a 0.3 mm sweep shorter than l_safe may
+be unsafe. Without the lattice the sweep finds drills unsafe more than h before l_safe (grazing
+contacts), which is why the lattice exists (docs/simulator.md, "Slice lattice").
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from psp.bench.lsafe import first_unsafe_translation
 from psp.sim import SimConfig, Simulator, native
 from tests.sim.compare import random_poses, random_world
 
@@ -69,15 +71,8 @@ def _first_unsafe_on_a_sweep(seed: int, lattice: bool, n: int = 48, step: float 
     sim = Simulator(inst, SimConfig(observation=False, kernel=KERNELS[-1], l_max=30.0, slice_lattice=lattice))
     tip, rot = random_poses(rng, n, layers, nogo, inst[0].gs.d_mm)
     inst_idx = torch.as_tensor(rng.integers(0, 2, n))
-    g = torch.Generator().manual_seed(0)
-    _, out = sim.initial_state(n, g, instance=inst_idx, tip=tip, rot=rot)
-    deltas = torch.arange(0.0, 30.0, step)
-    m = len(deltas)
-    moved = (tip[:, None] + deltas[None, :, None] * rot[:, None, :, 0]).reshape(-1, 3)
-    _, swept = sim.initial_state(n * m, g, instance=inst_idx.repeat_interleave(m), tip=moved,
-                                 rot=rot[:, None].expand(n, m, 3, 3).reshape(-1, 3, 3))
-    unsafe = swept["cost"].view(n, m) > 0
-    first = torch.where(unsafe.any(1), deltas[unsafe.int().argmax(1)], torch.full((n,), float("inf")))
+    _, out = sim.initial_state(n, torch.Generator().manual_seed(0), instance=inst_idx, tip=tip, rot=rot)
+    first = first_unsafe_translation(sim, tip, rot, inst_idx, torch.arange(0.0, 30.0, step))
     keep = (out["cost"] == 0) & (out["safe_distance"] < 30.0)
     return out["safe_distance"][keep], first[keep]
 

@@ -100,7 +100,7 @@ def test_touching_no_go_costs_one(world):
     assert d.cost == 1.0
     # approaching it from the muscle at y = 50.3: the no-go starts at y = 60, 9.7 mm ahead.
     # Y = 50.4 (phase -0.1); slice 0 reaches it for 50.4 + 0.9 m >= 60, m = 11: l_safe =
-    # 10.5 * 0.9 + 0.1 = 9.55 in (9.7 - h, 9.7 + h]: the tip at 59.85 rounds to Y = 60.3
+    # 10.5 * 0.9 + 0.1 = 9.55 in (9.7 - h, 9.7 + h]: a tip just past 59.85 rounds to Y = 60.3
     _, out = place(sim, -5.5, 50.3, instance=1)
     assert out["safe_distance"].item() == pytest.approx(9.55, abs=1e-4)
     # exact for the simulator's own judgement of the translated drill
@@ -125,7 +125,7 @@ def test_breaking_through_the_far_cortex(world):
     assert ys[-1] == pytest.approx(98.3, abs=1e-4)
     # the analytic distance to the exit face y = 100 is 1.7 mm. Y = 98.1 (phase 0.2); slice 0 has
     # left the bone from m = 3 (98.1 + 2.7 = 100.8; m = 2 gives 99.9, the cortex): l_safe =
-    # 2.5 * 0.9 - 0.2 = 2.05, reached when the tip rounds to Y = 100.8, at y = 100.35
+    # 2.5 * 0.9 - 0.2 = 2.05: a tip just past y = 100.35 rounds to Y = 100.8
     l_before = out["safe_distance"].item()
     assert l_before == pytest.approx(2.05, abs=1e-4)
     assert 1.7 - H / 2 <= l_before <= 1.7 + H / 2
