@@ -159,7 +159,8 @@ def safe_distance_counts(nogo: torch.Tensor, bone: torch.Tensor, num_disk: int |
     first = torch.argmax(unsafe.int(), dim=1)  # first True (0 if none)
     dist = first.float() * axial_step
     if phase is not None:
-        dist = torch.where(first > 0, dist - (0.5 * axial_step + phase), torch.zeros_like(dist)).clamp(min=0.0)
+        # first >= 1 and phase < h / 2 make (first - 1/2) h - phase > 0; first = 0 (unsafe now) gives 0
+        dist = torch.where(first > 0, dist - (0.5 * axial_step + phase), torch.zeros_like(dist))
     dist = dist.clamp(max=l_max)
     return torch.where(any_unsafe, dist, torch.full_like(dist, l_max))
 

@@ -317,8 +317,9 @@ class Simulator:
         return tuple((c, torch.nonzero(cls == c).flatten()) for c in range(len(self.class_disk)))
 
     def _cylinder(self, tip: torch.Tensor, rot: torch.Tensor, radius: torch.Tensor, grid: torch.Tensor,
-                  scale: torch.Tensor, record: torch.Tensor, groups) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Sample the extended cylinder of every drill.
+                  scale: torch.Tensor, record: torch.Tensor, groups, phase: torch.Tensor, shift: torch.Tensor
+                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Sample the extended cylinder of every drill, slices placed by (phase, shift) (``_slice_lattice``).
 
         Returns (counts, new_damage): per-slice counts int32[N, K+S] ("nogo", "bone") and
         int32[N, S] ("cancellous"), and int64[N] preserve voxels newly marked in ``record``.
@@ -331,7 +332,6 @@ class Simulator:
         dims = self.bank.shape[grid]
         offset = self.bank.offset[grid]
         KA, SB = self._ahead_p, self._back_p
-        phase, shift = self._slice_lattice(tip, rot)
         nogo = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
         bone = torch.zeros(n, KA + SB, dtype=torch.int32, device=dev)
         wall = self.config.wall_breach
@@ -380,8 +380,7 @@ class Simulator:
                 can.index_copy_(0, rows, cd)
                 new_damage.index_copy_(0, rows, dd)
         K, S = self.num_ahead, self.num_back
-        out = {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S],
-               "phase": phase if self.config.slice_lattice else None}
+        out = {"nogo": nogo[:, KA - K: KA + S], "bone": bone[:, KA - K: KA + S], "cancellous": can[:, :S]}
         if wall:
             out["inner_bone"], out["num_inner"] = inner_bone[:, KA - K: KA + S], num_inner
         return out, new_damage
@@ -408,7 +407,8 @@ class Simulator:
     def _measure(self, tip, rot, diameter, grid, scale, instance, record, groups):
         """Everything read off one pose: safe bool[N], penetration float[N] (mm), l_safe float[N]
         (mm), tip label uint8[N], preserve voxels newly damaged int64[N]."""
-        cnt, new_damage = self._cylinder(tip, rot, 0.5 * diameter, grid, scale, record, groups)
+        phase, shift = self._slice_lattice(tip, rot)
+        cnt, new_damage = self._cylinder(tip, rot, 0.5 * diameter, grid, scale, record, groups, phase, shift)
         K, S = self.num_ahead, self.num_back
         C = self._class_c[self._class_of[instance]]  # samples per slice of each drill
         nogo, bone = cnt["nogo"], cnt["bone"]
@@ -418,7 +418,7 @@ class Simulator:
         safe = measure.is_safe_counts(nogo[:, K:], bone[:, K:], C, tef, None if ib is None else ib[:, K:], ni, ent)
         penetration = measure.cancellous_length_counts(cnt["cancellous"], C, self.h)
         l_safe = measure.safe_distance_counts(nogo, bone, C, K, S, self.h, self.config.l_max, tef, ib, ni, ent,
-                                              phase=cnt["phase"])
+                                              phase=phase if self.config.slice_lattice else None)
         a, b = self._voxel_map(grid, scale)
         tip_label = self._label_at(grid, a, b, tip)
         return safe, penetration, l_safe, tip_label, new_damage
