@@ -37,6 +37,7 @@ from tqdm import tqdm
 
 from psp import runs
 from psp.config import PROTOCOLS, TrainConfig
+from psp.evaluation.metrics import angle_to_gs
 from psp.models import Agent, SafetyFilter, make_agent
 from psp.models.actor_critic import CRITIC_FEATURES_KEY, FEATURES_KEY
 from psp.objectives import PPO_LOSS_TERMS, WEIGHTS_KEY, SafetyEnsembleLoss, make_ppo_loss
@@ -161,12 +162,24 @@ def _get(td: TensorDictBase, key: str) -> torch.Tensor | None:
     return None
 
 
+def _axis_angle(td: TensorDictBase) -> torch.Tensor | None:
+    """float[N, T] rad: angle of the drill axis e_x to the GS direction after each step, from
+    the env's ("next", "privileged", "rot" / "gs_direction"); None when they are absent."""
+    for pre in (("next",), ()):
+        rot = td.get((*pre, "privileged", "rot"), None)
+        gs = td.get((*pre, "privileged", "gs_direction"), None)
+        if rot is not None and gs is not None:
+            return angle_to_gs(rot, gs)
+    return None
+
+
 class EpisodeTracker:
     """Per-env running sums over consecutive batches; reports episodes that finish.
 
     ``update(data)`` takes a collected batch [N, T] and returns, for the episodes that ended
-    in it: return (sum of rewards), safe (never cost > 0), length, and the final
-    penetration_mm / damage_mm / instance.
+    in it: return (sum of rewards), safe (never cost > 0), length, the final
+    penetration_mm / damage_mm / instance, and angle_rad, the final drill axis's angle to the
+    GS direction (when the batch carries the env's "privileged" pose and GS keys).
     """
 
     def __init__(self, num_envs: int):
@@ -180,6 +193,7 @@ class EpisodeTracker:
         cost = torch.zeros_like(reward) if cost is None else cost.float().cpu()
         done = _get(data, "done").bool().cpu()
         finals = {k: _get(data, k) for k in (*INFO_KEYS, "instance")}
+        finals["angle_rad"] = _axis_angle(data)
         out: dict[str, list[torch.Tensor]] = {k: [] for k in ("return", "safe", "length", *finals)}
         for t in range(reward.shape[1]):
             self.ret += reward[:, t]
@@ -578,6 +592,8 @@ class Trainer:
             for k in INFO_KEYS:
                 if k in eps:
                     m[f"train/{k}"] = float(eps[k].mean())
+            if "angle_rad" in eps:  # alignment with the GS at the episode's end
+                m["train/angle_rad"] = float(eps["angle_rad"].mean())
             if "penetration_mm" in eps:
                 m["train/safe_penetration_mm"] = float((eps["penetration_mm"] * eps["safe"]).mean())
             if self.gs_penetration is not None and "instance" in eps and "penetration_mm" in eps:

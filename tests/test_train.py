@@ -126,6 +126,7 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
     # start curriculum (conf/experiment/smoke.yaml): 1 - (frames / 2048) / 0.5 at 0, 512, 1024, 1536 frames
     assert metrics["train/start_align"][1] == pytest.approx([1.0, 0.5, 0.0, 0.0])
     assert "train/r_align" in metrics  # the approach shaping's per-step mean
+    assert "train/angle_rad" in metrics  # the final axis's angle to the GS
     result = json.loads((run_dir / "eval.json").read_text())
     for policy in ("without_filter", "with_filter"):
         for k in ("safe_rate", "penetration_mm", "damage_mm"):
@@ -307,3 +308,35 @@ def test_take_rows_is_advanced_indexing():
     odd = td["odd"][1:]  # 9-byte offset: not
     assert torch.equal(take_rows(shifted, sub)["observation"], shifted[sub]["observation"])
     assert torch.equal(take_rows(TensorDict({"odd": odd}, [49]), sub)["odd"], odd[sub])
+
+
+def test_episode_tracker_reports_final_angle_to_gs():
+    """Two drills, three steps; drill 0 ends its episode at t = 1 with its axis turned 0.3 rad
+    about e_z from the GS direction (1, 0, 0), drill 1 at t = 2 turned 0.1 rad about e_y: the
+    tracker reports those two angles, the returns 1 + 2 and 1 + 1 + 1, and lengths 2 and 3."""
+    import math
+
+    from tensordict import TensorDict
+
+    from psp.train import EpisodeTracker
+
+    def rot_z(a):
+        c, s = math.cos(a), math.sin(a)
+        return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def rot_y(a):
+        c, s = math.cos(a), math.sin(a)
+        return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+    rot = torch.eye(3).expand(2, 3, 3, 3).clone()
+    rot[0, 1], rot[1, 2] = rot_z(0.3), rot_y(0.1)
+    done = torch.zeros(2, 3, 1, dtype=torch.bool)
+    done[0, 1], done[1, 2] = True, True
+    nxt = {"reward": torch.tensor([[1.0, 2.0, 5.0], [1.0, 1.0, 1.0]])[..., None], "done": done,
+           "cost": torch.zeros(2, 3, 1),
+           "privileged": {"rot": rot, "gs_direction": torch.tensor([1.0, 0.0, 0.0]).expand(2, 3, 3)}}
+    data = TensorDict({"next": nxt}, batch_size=[2, 3])
+    eps = EpisodeTracker(2).update(data)
+    assert sorted(eps["angle_rad"].tolist()) == pytest.approx([0.1, 0.3], abs=1e-6)
+    assert sorted(eps["return"].tolist()) == [3.0, 3.0]
+    assert sorted(eps["length"].tolist()) == [2.0, 3.0]
