@@ -25,6 +25,7 @@ safety:                  # filter overrides on top of the checkpoint's (null = k
   lmbda: null
   margin: null
   margin_mode: null      # constant | forward_step
+  side_guard: null       # true: also back out of sideways / turning steps with the tip out of bone, the shaft in it
 references: []           # scripted policies on the same episodes, e.g. [gs_follower,random]
 device: cpu
 num_threads: 1

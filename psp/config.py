@@ -68,6 +68,9 @@ class SafetyConfig:
     lmbda: float = 1.0  # filter: intervene where mean - lmbda * std < margin
     margin: float = 0.0  # filter margin in mm (0 = paper); forward_step mode: a buffer added to the step
     margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region + margin)
+    # filter: also replace sideways / turning steps by backward while the tip is out of bone and the
+    # shaft in cancellous bone (SafetyFilter docstring; not in the SPEC)
+    side_guard: bool = False
     filter_during_training: bool = False  # run the filter inside the training rollouts
     eval_lmbdas: list[float] = field(default_factory=list)  # extra lambdas for the final evaluation
 

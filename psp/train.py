@@ -692,9 +692,10 @@ class Trainer:
             filt.lmbda = default_lmbda
         # the other margin rule on the same episodes (SPEC 9: evaluate both; no retraining)
         if filt.margin_by_region is None:
-            other, key = SafetyFilter(lmbda=default_lmbda, margin_by_region=forward_steps(cfg)), "with_filter_forward_step"
+            other, key = (SafetyFilter(lmbda=default_lmbda, margin_by_region=forward_steps(cfg), side_guard=filt.side_guard),
+                          "with_filter_forward_step")
         else:
-            other, key = SafetyFilter(lmbda=default_lmbda, margin=0.0), "with_filter_margin_0"
+            other, key = SafetyFilter(lmbda=default_lmbda, margin=0.0, side_guard=filt.side_guard), "with_filter_margin_0"
         policy = TensorDictSequential(self.agent.actor, self.agent.safety, other.to(self.device))
         result[key] = evaluate(env, policy, int(ev.episodes), ev.deterministic, gs, seed=eval_seed)
         result[key]["lmbda"] = default_lmbda

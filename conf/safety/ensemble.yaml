@@ -13,5 +13,6 @@ expectile: 0.5             # l_safe expectile regressed: 0.5 = mean (MSE); < 0.5
 lmbda: 1.0                 # filter: backward where mean - lmbda * std < margin
 margin: 0.0                # mm; 0 = the paper's rule (forward_step mode: added to the step, a noise buffer)
 margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region + margin)
+side_guard: false          # filter: also back out of sideways / turning steps while the tip is out of bone and the shaft in it
 filter_during_training: false
 eval_lmbdas: []            # extra lambdas evaluated at the end (no retraining)

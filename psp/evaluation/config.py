@@ -31,6 +31,7 @@ class SafetyOverrides:
     lmbda: float | None = None
     margin: float | None = None  # mm (constant mode; forward_step mode: added to the step)
     margin_mode: str | None = None  # constant | forward_step
+    side_guard: bool | None = None  # also replace sideways / turning steps with the tip out of bone, the shaft in it
 
 
 @dataclass

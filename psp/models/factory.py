@@ -123,6 +123,7 @@ def make_agent(
         table = list(margin_by_region)
     else:
         raise ValueError(f"safety.margin_mode must be 'constant' or 'forward_step', got {safety.margin_mode!r}")
-    filt = SafetyFilter(lmbda=float(safety.lmbda), margin=float(safety.margin), margin_by_region=table)
+    filt = SafetyFilter(lmbda=float(safety.lmbda), margin=float(safety.margin), margin_by_region=table,
+                        side_guard=bool(getattr(safety, "side_guard", False)))
     return Agent(actor=ac.actor, critic=ac.critic, value=ac.value, ensemble=ensemble,
                  safety=make_safety_module(ensemble, obs_key), filter=filt)

@@ -18,6 +18,8 @@ from torch import nn
 from psp.models.encoder import GridEncoder, activation_class
 
 BACKWARD_ACTION = 1  # SPEC section 4
+SIDE_ACTIONS = (2, 9)  # first and last of +/-y, +/-z, +/-beta, +/-gamma (SPEC section 4)
+BONE_REGIONS_FROM = 2  # tip regions >= 2 are cortical, cancellous (psp.sim.motion.REGION_CORTICAL)
 
 
 class EnsembleLinear(nn.Module):
@@ -142,11 +144,18 @@ class SafetyFilter(TensorDictModuleBase):
     ``margin`` (a buffer for the step's motion noise, e.g. 0.5 mm); the region index is read
     from ``region_key``.
 
+    ``side_guard`` (not in the SPEC; off by default) also replaces the sideways and turning
+    actions (2-9) while the tip is out of bone (air or soft tissue) but the shaft is in
+    cancellous bone (``penetration_key`` > 0 mm): the motion table scales a step by the tip's
+    region, so such a drill, its tip just past the far cortex, moves 0.4 mm / 0.01 rad and
+    levers its shaft out of the bone, a breakthrough that no forward distance foresees.
+
     Reads "action" int64[*B], "safety_mean" and "safety_std" float[*B, 1] (and ``region_key``
-    int[*B] or [*B, 1] in region mode). Writes "action" (filtered), "action_unfiltered" (the
-    actor's choice) and "filter_intervened" bool[*B]. With ``update_log_prob`` and "logits" in
-    the tensordict, "action_log_prob" is recomputed for the executed action (only matters when
-    the filter runs during training).
+    int[*B] or [*B, 1] in region mode or with the side guard, and ``penetration_key``
+    float[*B, 1] with the side guard). Writes "action" (filtered), "action_unfiltered" (the
+    actor's choice) and "filter_intervened" bool[*B] (either rule). With ``update_log_prob``
+    and "logits" in the tensordict, "action_log_prob" is recomputed for the executed action
+    (only matters when the filter runs during training).
     """
 
     def __init__(
@@ -157,6 +166,8 @@ class SafetyFilter(TensorDictModuleBase):
         region_key: str = "tip_region",
         backward_action: int = BACKWARD_ACTION,
         update_log_prob: bool = True,
+        side_guard: bool = False,
+        penetration_key: str = "penetration_mm",
     ):
         super().__init__()
         self.lmbda = float(lmbda)
@@ -164,32 +175,48 @@ class SafetyFilter(TensorDictModuleBase):
         self.region_key = region_key
         self.backward_action = int(backward_action)
         self.update_log_prob = bool(update_log_prob)
+        self.side_guard = bool(side_guard)
+        self.penetration_key = penetration_key
         table = None if margin_by_region is None else torch.as_tensor(list(margin_by_region), dtype=torch.float32)
         self.register_buffer("margin_by_region", table)
-        self.in_keys = ["action", "safety_mean", "safety_std"] + ([region_key] if table is not None else [])
+        reads_region = table is not None or self.side_guard
+        self.in_keys = (["action", "safety_mean", "safety_std"] + ([region_key] if reads_region else [])
+                        + ([penetration_key] if self.side_guard else []))
         self.out_keys = ["action", "action_unfiltered", "filter_intervened"]
 
     @property
     def margin_label(self) -> str:
-        """"0.5" (constant), "forward_step" or "forward_step+0.5" (the step plus a buffer)."""
+        """"0.5" (constant), "forward_step" or "forward_step+0.5" (the step plus a buffer); with
+        " side_guard" appended when the side guard is on."""
         if self.margin_by_region is None:
-            return f"{self.margin:g}"
-        return "forward_step" if self.margin == 0 else f"forward_step{self.margin:+g}"
+            label = f"{self.margin:g}"
+        else:
+            label = "forward_step" if self.margin == 0 else f"forward_step{self.margin:+g}"
+        return f"{label} side_guard" if self.side_guard else label
+
+    def _per_sample(self, td: TensorDictBase, key: str) -> torch.Tensor:
+        value = td.get(key)
+        return value.squeeze(-1) if value.dim() == td.batch_dims + 1 else value
 
     def threshold(self, td: TensorDictBase) -> torch.Tensor | float:
         """float[*B] per-sample margin (region mode: the region's + ``margin``) or the constant margin."""
         if self.margin_by_region is None:
             return self.margin
-        region = td.get(self.region_key).long()
-        if region.dim() == td.batch_dims + 1:
-            region = region.squeeze(-1)
-        return self.margin_by_region[region] + self.margin
+        return self.margin_by_region[self._per_sample(td, self.region_key).long()] + self.margin
+
+    def guarded(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """bool[*B]: a sideways or turning action while the tip is out of bone and the shaft in it."""
+        side = (action >= SIDE_ACTIONS[0]) & (action <= SIDE_ACTIONS[1])
+        tip_out = self._per_sample(td, self.region_key).long() < BONE_REGIONS_FROM
+        return side & tip_out & (self._per_sample(td, self.penetration_key) > 0)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         action = td.get("action")
         mean = td.get("safety_mean").squeeze(-1)
         std = td.get("safety_std").squeeze(-1)
         intervene = (mean - self.lmbda * std) < self.threshold(td)
+        if self.side_guard:
+            intervene = intervene | self.guarded(td, action)
         filtered = torch.where(intervene, torch.full_like(action, self.backward_action), action)
         td.set("action_unfiltered", action)
         td.set("action", filtered)

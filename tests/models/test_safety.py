@@ -74,6 +74,32 @@ def test_filter_forward_step_margin_per_region():
     assert out["filter_intervened"].tolist() == [True, False, False, True]
 
 
+def test_filter_side_guard_backs_out_of_sideways_steps_with_the_shaft_in_bone():
+    # every head predicts 20 mm ahead: the distance rule never acts (margin 0)
+    preds = [[20.0] * 5] * 8
+    actions = [3, 9, 0, 10, 1, 3, 3, 6]    # -y, -gamma, forward, none, backward, -y, -y, +beta
+    region = [1, 1, 1, 1, 1, 3, 1, 0]      # soft x 5, cancellous, soft, air
+    pen = [[45.0], [45.0], [45.0], [45.0], [45.0], [45.0], [0.0], [2.0]]
+    td = _heads_td(preds, actions, region)
+    td["penetration_mm"] = torch.tensor(pen)
+    out = SafetyFilter(lmbda=1.0, margin=0.0, side_guard=True)(td.clone())
+    # guarded: sideways / turning (2-9) with the tip out of bone (air, soft) and pen > 0 mm;
+    # forward, none and backward pass; a tip in bone (its side steps do not move) passes; a shaft
+    # not in cancellous bone passes
+    assert out["filter_intervened"].tolist() == [True, True, False, False, False, False, False, True]
+    assert out["action"].tolist() == [1, 1, 0, 10, 1, 3, 3, 1]
+    off = SafetyFilter(lmbda=1.0, margin=0.0)(td.clone())
+    assert not off["filter_intervened"].any()
+    # both rules together: the distance rule still acts on its own
+    td2 = _heads_td([[0.5] * 5, [20.0] * 5], [0, 2], [3, 1])
+    td2["penetration_mm"] = torch.tensor([[10.0], [10.0]])
+    both = SafetyFilter(lmbda=0.0, margin_by_region=[5.0, 4.0, 1.0, 2.0], side_guard=True)(td2)
+    assert both["filter_intervened"].tolist() == [True, True]
+    assert SafetyFilter(side_guard=True).margin_label == "0 side_guard"
+    assert SafetyFilter(margin=0.5, margin_by_region=[5.0, 4.0, 1.0, 2.0], side_guard=True).margin_label == \
+        "forward_step+0.5 side_guard"
+
+
 def test_filter_recomputes_log_prob_of_executed_action():
     logits = torch.log(torch.tensor([[0.5, 0.25, 0.25] + [0.0] * 8]).clamp_min(1e-12))
     td = _heads_td([[0.0] * 5], actions=[0])
