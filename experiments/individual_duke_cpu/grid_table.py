@@ -7,7 +7,6 @@ import csv
 import glob
 import sys
 
-SEEDS = [12345, 1000, 2000]
 rows = collections.defaultdict(dict)
 for name in sys.argv[1:]:
     for f in sorted(glob.glob(f"runs/evalgrid/{name}/*/*/results.csv")):
@@ -15,7 +14,10 @@ for name in sys.argv[1:]:
             key = (name, "without_filter" if r["filter"] == "0" else "filter", r["lmbda"], r["margin"])
             rows[key][int(r["seed"])] = (float(r["safe_rate_pct"]), float(r["penetration_gs_pct"]), float(r["damage_mm"]),
                                          r["intervention_rate_pct"], int(r["episodes"]))
-print("| policy | filter | lambda | margin | safe % per seed (12345, 1000, 2000) | safe % pooled | % of GS | damage mm | interventions % |")
+# the seeds in the order eval_grid.sh runs them (12345, 1000, 2000), then any others ascending
+found = sorted({s for per_seed in rows.values() for s in per_seed}, key=lambda s: ({12345: 0, 1000: 1, 2000: 2}.get(s, 3), s))
+SEEDS = found
+print(f"| policy | filter | lambda | margin | safe % per seed ({', '.join(map(str, SEEDS))}) | safe % pooled | % of GS | damage mm | interventions % |")
 print("|---|---|---|---|---|---:|---:|---:|---:|")
 for key, per_seed in rows.items():
     v = [per_seed[s] for s in SEEDS if s in per_seed]

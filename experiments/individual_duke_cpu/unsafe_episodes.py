@@ -1,7 +1,10 @@
 """Where do a checkpoint's unsafe episodes start? First unsafe step per episode: action, tip region, true l_safe and the ensemble's mean and std (default 100 Duke episodes, seed 1000, the checkpoint's filter).
 
+The episodes are those of ``psp.evaluate seed=S episodes=N`` (one batch of N, seeded the same
+way), so the episode numbers match its episodes.csv.
+
     python experiments/individual_duke_cpu/unsafe_episodes.py runs/<run>/checkpoints/last.pt \
-        [--margin-mode forward_step] [--margin 0.5] [--episodes 200] [--seed 12345]
+        [--margin-mode forward_step] [--margin 0.5] [--side-guard] [--episodes 200] [--seed 12345]
 """
 import argparse
 from collections import Counter
@@ -9,8 +12,8 @@ from collections import Counter
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from psp.evaluation.evaluator import load_agent, make_eval_env
-from psp.train import build_instances
+from psp.evaluation.evaluator import build_human_instances, load_agent, make_eval_env
+from psp.evaluation.rollout import chunk_seeds
 
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint")
@@ -18,16 +21,19 @@ ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_ste
 ap.add_argument("--episodes", type=int, default=100)
 ap.add_argument("--seed", type=int, default=1000)
 ap.add_argument("--margin", type=float, default=None, help="filter margin (forward_step mode: buffer added to the step)")
+ap.add_argument("--side-guard", action="store_true", help="the filter's side guard (SafetyFilter)")
 args = ap.parse_args()
 torch.set_num_threads(1)
-L = load_agent(args.checkpoint, safety={"margin_mode": args.margin_mode, "margin": args.margin})
+L = load_agent(args.checkpoint, safety={"margin_mode": args.margin_mode, "margin": args.margin,
+                                       "side_guard": True if args.side_guard else None})
 cfg = L.config
-inst = build_instances(cfg.anatomy, ["Duke"])
-env = make_eval_env(cfg.env, inst, args.episodes, args.episodes, args.seed, "cpu")
+inst = build_human_instances(cfg.anatomy, "Duke")
+env = make_eval_env(cfg.env, inst, args.episodes, args.episodes, args.seed, "cpu", observation=True)
 pol = L.agent.policy(with_filter=True)  # actor, ensemble, filter
 names = ["fwd", "back", "+y", "-y", "+z", "-z", "+b", "-b", "+g", "-g", "none"]
+env.set_seed(chunk_seeds(args.seed, 1)[0])  # as psp.evaluation.rollout does for its first batch
 with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-    ro = env.rollout(200, pol, break_when_any_done=False)
+    ro = env.rollout(int(env.config.horizon), pol, break_when_any_done=False, tensordict=env.reset(), auto_reset=False)
 cost = ro["next", "cost"][..., 0]          # [N, T]
 lsafe = ro["safe_distance"][..., 0]        # before the action
 m, s = ro["safety_mean"][..., 0], ro["safety_std"][..., 0]
@@ -39,15 +45,15 @@ print("unsafe episodes", int(unsafe.sum()), "of", len(unsafe), "| filter interve
       round(100 * float(ro["filter_intervened"].float().mean()), 2))
 c = Counter()
 rows = []
-for i in torch.nonzero(unsafe).flatten().tolist():
+for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of psp.evaluate's episodes.csv
     t = int(torch.nonzero(cost[i] > 0)[0])
     iid = int(ro["instance"][i, 0, 0])
     c[(names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]))] += 1
-    rows.append((inst[iid].name if hasattr(inst[iid], "name") else iid, t, names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]),
+    rows.append((inst[iid].name if hasattr(inst[iid], "name") else iid, i, t, names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]),
                  round(float(lsafe[i, t]), 1), round(float(m[i, t]), 1), round(float(s[i, t]), 2),
                  round(float(ro["next", "penetration_mm"][i, t, 0]), 1), int((cost[i] > 0).sum())))
 print("first unsafe step: (action, region before, region after) -> count", c.most_common())
-print("instance, t, action, reg, reg2, true l_safe, pred mean, pred std, pen, unsafe steps")
+print("instance, episode, t, action, reg, reg2, true l_safe, pred mean, pred std, pen, unsafe steps")
 for r in rows:
     print(r)
 # ensemble quality on all steps
