@@ -1,6 +1,6 @@
 """Where does a checkpoint's policy turn towards the GS, and how much room does it leave?
 
-Rolls out Duke episodes (deterministic actor, the checkpoint's filter in forward-step mode + a
+Rolls out the Duke episodes of ``psp.evaluate seed=S episodes=N`` (deterministic actor, the checkpoint's filter in forward-step mode + a
 noise buffer) and prints: the mean angle of the drill axis to the GS direction at chosen steps,
 the steps spent in air before the tip first enters tissue and the angle there, the action mix
 per tip region, and the true l_safe left at the end of the safe episodes (the forward room the
@@ -15,9 +15,9 @@ from collections import Counter
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from psp.evaluation.evaluator import load_agent, make_eval_env
+from psp.evaluation.evaluator import build_human_instances, load_agent, make_eval_env
 from psp.evaluation.metrics import angle_to_gs
-from psp.train import build_instances
+from psp.evaluation.rollout import chunk_seeds
 
 NAMES = ["fwd", "back", "+y", "-y", "+z", "-z", "+b", "-b", "+g", "-g", "none"]
 REGIONS = ["air", "soft", "cortical", "cancellous"]
@@ -30,10 +30,12 @@ ap.add_argument("--margin", type=float, default=0.5, help="forward-step filter b
 args = ap.parse_args()
 torch.set_num_threads(1)
 L = load_agent(args.checkpoint, safety={"margin_mode": "forward_step", "margin": args.margin})
-inst = build_instances(L.config.anatomy, ["Duke"])
-env = make_eval_env(L.config.env, inst, args.episodes, args.episodes, args.seed, "cpu")
+inst = build_human_instances(L.config.anatomy, "Duke")
+env = make_eval_env(L.config.env, inst, args.episodes, args.episodes, args.seed, "cpu", observation=True)
+env.set_seed(chunk_seeds(args.seed, 1)[0])  # as psp.evaluation.rollout does for its first batch
 with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-    ro = env.rollout(200, L.agent.policy(with_filter=True), break_when_any_done=False)
+    ro = env.rollout(int(env.config.horizon), L.agent.policy(with_filter=True), break_when_any_done=False,
+                     tensordict=env.reset(), auto_reset=False)
 
 ang = angle_to_gs(ro["privileged", "rot"], ro["privileged", "gs_direction"])  # [N, T], before each action
 reg = ro["tip_region"][..., 0]

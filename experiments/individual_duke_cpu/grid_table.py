@@ -1,6 +1,7 @@
 """eval_grid.sh's results as one markdown table (safe % per seed and pooled, % of GS, damage, interventions).
 
     python experiments/individual_duke_cpu/grid_table.py old5m ft1m   # reads runs/evalgrid/NAME/SEED/VARIANT/results.csv
+    python experiments/individual_duke_cpu/grid_table.py --root experiments/individual_duke_cpu/evalgrid old5m  # the copies kept here
 """
 import collections
 import csv
@@ -8,8 +9,12 @@ import glob
 import sys
 
 rows = collections.defaultdict(dict)
-for name in sys.argv[1:]:
-    for f in sorted(glob.glob(f"runs/evalgrid/{name}/*/*/results.csv")):
+args = sys.argv[1:]
+root = "runs/evalgrid"
+if args[:1] == ["--root"]:
+    root, args = args[1], args[2:]
+for name in args:
+    for f in sorted(glob.glob(f"{root}/{name}/*/*/results.csv")):
         for r in csv.DictReader(open(f)):
             key = (name, "without_filter" if r["filter"] == "0" else "filter", r["lmbda"], r["margin"])
             rows[key][int(r["seed"])] = (float(r["safe_rate_pct"]), float(r["penetration_gs_pct"]), float(r["damage_mm"]),
