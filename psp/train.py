@@ -562,6 +562,8 @@ class Trainer:
                     record(k, out[k])
                 with torch.no_grad():
                     rule = (out["mean_mm"] - filt.lmbda * out["std_per_sample_mm"]) < filt.threshold(sub)
+                    if filt.side_guard:
+                        rule = rule | filt.guarded(sub, sub.get("action"))
                 record("would_intervene", rule.float())
         metrics = {f"train/{k}": _mean(terms[k]) for k in (*PPO_LOSS_TERMS, *PPO_DIAGNOSTICS, "grad_norm") if k in terms}
         metrics["train/lr"] = a.lr * factor
@@ -688,6 +690,7 @@ class Trainer:
                                        seed=eval_seed)
                 result[key]["lmbda"] = lmbda
                 result[key]["margin"] = filt.margin if filt.margin_by_region is None else filt.margin_label
+                result[key]["side_guard"] = filt.side_guard
         finally:
             filt.lmbda = default_lmbda
         # the other margin rule on the same episodes (SPEC 9: evaluate both; no retraining)
@@ -699,6 +702,7 @@ class Trainer:
         policy = TensorDictSequential(self.agent.actor, self.agent.safety, other.to(self.device))
         result[key] = evaluate(env, policy, int(ev.episodes), ev.deterministic, gs, seed=eval_seed)
         result[key]["lmbda"] = default_lmbda
+        result[key]["side_guard"] = other.side_guard
         env.close()
         flat = {}
         for k, v in result.items():

@@ -131,6 +131,7 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
     for policy in ("without_filter", "with_filter"):
         for k in ("safe_rate", "penetration_mm", "damage_mm"):
             assert k in result[policy]
+    assert result["with_filter"]["side_guard"] is False  # safety.side_guard's default, recorded
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run missing"
 
 

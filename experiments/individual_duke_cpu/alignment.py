@@ -13,14 +13,10 @@ import argparse
 from collections import Counter
 
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from episodes import evaluate_episodes, unsafe_per_episode
 
-from psp.evaluation.evaluator import build_human_instances, load_agent, make_eval_env
 from psp.evaluation.metrics import angle_to_gs
-from psp.evaluation.rollout import chunk_seeds
-
-NAMES = ["fwd", "back", "+y", "-y", "+z", "-z", "+b", "-b", "+g", "-g", "none"]
-REGIONS = ["air", "soft", "cortical", "cancellous"]
+from psp.sim.motion import ACTION_NAMES, REGION_NAMES
 
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint")
@@ -28,34 +24,32 @@ ap.add_argument("--episodes", type=int, default=100)
 ap.add_argument("--seed", type=int, default=1000)
 ap.add_argument("--margin", type=float, default=0.5, help="forward-step filter buffer, mm")
 args = ap.parse_args()
-torch.set_num_threads(1)
-L = load_agent(args.checkpoint, safety={"margin_mode": "forward_step", "margin": args.margin})
-inst = build_human_instances(L.config.anatomy, "Duke")
-env = make_eval_env(L.config.env, inst, args.episodes, args.episodes, args.seed, "cpu", observation=True)
-env.set_seed(chunk_seeds(args.seed, 1)[0])  # as psp.evaluation.rollout does for its first batch
-with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-    ro = env.rollout(int(env.config.horizon), L.agent.policy(with_filter=True), break_when_any_done=False,
-                     tensordict=env.reset(), auto_reset=False)
-
+_, _, ro = evaluate_episodes(args.checkpoint, args.episodes, args.seed,
+                             {"margin_mode": "forward_step", "margin": args.margin})
 ang = angle_to_gs(ro["privileged", "rot"], ro["privileged", "gs_direction"])  # [N, T], before each action
 reg = ro["tip_region"][..., 0]
 act = ro["action"]
 n = ang.shape[0]
 print(f"{n} episodes, seed {args.seed}; angle to the GS (rad), mean over episodes, before step t:")
-print("  " + "  ".join(f"t={t}: {float(ang[:, t].mean()):.3f}" for t in (0, 5, 10, 20, 50, 199)))
+T = ang.shape[1]
+print("  " + "  ".join(f"t={t}: {float(ang[:, t].mean()):.3f}" for t in sorted({min(t, T - 1) for t in (0, 5, 10, 20, 50, T - 1)})))
 in_tissue = reg >= 1
-first = torch.where(in_tissue.any(1), in_tissue.float().argmax(1), torch.full((n,), ang.shape[1] - 1))
+first = torch.where(in_tissue.any(1), in_tissue.float().argmax(1), torch.full((n,), T - 1))
 a_first = ang[torch.arange(n), first]
 print(f"steps in air before the tip enters tissue: mean {float(first.float().mean()):.1f}; "
       f"angle there {float(a_first.mean()):.3f} rad (start {float(ang[:, 0].mean()):.3f})")
-for r, name in enumerate(REGIONS):
+for r, name in enumerate(REGION_NAMES):
     c = Counter(act[reg == r].tolist())
     tot = sum(c.values())
     if tot:
-        mix = ", ".join(f"{NAMES[k]} {100 * v / tot:.0f}%" for k, v in c.most_common(5))
+        mix = ", ".join(f"{ACTION_NAMES[k]} {100 * v / tot:.0f}%" for k, v in c.most_common(5))
         print(f"  {name:10s} {tot:6d} steps: {mix}")
 room = ro["next", "safe_distance"][:, -1, 0]
-safe = ro["next", "cost"][..., 0].amax(1) == 0
-q = torch.quantile(room[safe], torch.tensor([0.1, 0.5, 0.9]))
-print(f"safe episodes {int(safe.sum())}/{n}; true l_safe left at the end (mm): "
-      f"10 % {q[0]:.2f}, median {q[1]:.2f}, 90 % {q[2]:.2f}; final penetration {float(ro['next', 'penetration_mm'][:, -1, 0].mean()):.1f} mm")
+safe = ~unsafe_per_episode(ro)
+pen = float(ro["next", "penetration_mm"][:, -1, 0].mean())
+if safe.any():
+    q = torch.quantile(room[safe], torch.tensor([0.1, 0.5, 0.9]))
+    print(f"safe episodes {int(safe.sum())}/{n}; true l_safe left at the end (mm): "
+          f"10 % {q[0]:.2f}, median {q[1]:.2f}, 90 % {q[2]:.2f}; final penetration {pen:.1f} mm")
+else:
+    print(f"safe episodes 0/{n}; final penetration {pen:.1f} mm")

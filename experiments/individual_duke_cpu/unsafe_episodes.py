@@ -10,10 +10,9 @@ import argparse
 from collections import Counter
 
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from episodes import evaluate_episodes, unsafe_per_episode
 
-from psp.evaluation.evaluator import build_human_instances, load_agent, make_eval_env
-from psp.evaluation.rollout import chunk_seeds
+from psp.sim.motion import ACTION_NAMES
 
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint")
@@ -23,29 +22,24 @@ ap.add_argument("--seed", type=int, default=1000)
 ap.add_argument("--margin", type=float, default=None, help="filter margin (forward_step mode: buffer added to the step)")
 ap.add_argument("--side-guard", action="store_true", help="the filter's side guard (SafetyFilter)")
 args = ap.parse_args()
-torch.set_num_threads(1)
-L = load_agent(args.checkpoint, safety={"margin_mode": args.margin_mode, "margin": args.margin,
-                                       "side_guard": True if args.side_guard else None})
-cfg = L.config
-inst = build_human_instances(cfg.anatomy, "Duke")
-env = make_eval_env(cfg.env, inst, args.episodes, args.episodes, args.seed, "cpu", observation=True)
-pol = L.agent.policy(with_filter=True)  # actor, ensemble, filter
-names = ["fwd", "back", "+y", "-y", "+z", "-z", "+b", "-b", "+g", "-g", "none"]
-env.set_seed(chunk_seeds(args.seed, 1)[0])  # as psp.evaluation.rollout does for its first batch
-with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-    ro = env.rollout(int(env.config.horizon), pol, break_when_any_done=False, tensordict=env.reset(), auto_reset=False)
+safety = {"margin_mode": args.margin_mode, "margin": args.margin, "side_guard": True if args.side_guard else None}
+L, inst, ro = evaluate_episodes(args.checkpoint, args.episodes, args.seed, safety)
+names = ACTION_NAMES
 cost = ro["next", "cost"][..., 0]          # [N, T]
 lsafe = ro["safe_distance"][..., 0]        # before the action
 m, s = ro["safety_mean"][..., 0], ro["safety_std"][..., 0]
 act = ro["action"]
 reg = ro["tip_region"][..., 0]
 reg2 = ro["next", "tip_region"][..., 0]
-unsafe = cost.amax(1) > 0
+unsafe = unsafe_per_episode(ro)
 print("unsafe episodes", int(unsafe.sum()), "of", len(unsafe), "| filter interventions (% of steps)",
       round(100 * float(ro["filter_intervened"].float().mean()), 2))
 c = Counter()
 rows = []
 for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of psp.evaluate's episodes.csv
+    if not (cost[i] > 0).any():  # unsafe at the start pose only
+        rows.append((inst[int(ro["instance"][i, 0, 0])].name, i, "unsafe start pose"))
+        continue
     t = int(torch.nonzero(cost[i] > 0)[0])
     iid = int(ro["instance"][i, 0, 0])
     c[(names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]))] += 1

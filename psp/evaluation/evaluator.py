@@ -139,7 +139,7 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
 
     Args:
         checkpoint: a .pt written by ``psp.train`` (``psp.runs.save_checkpoint``).
-        safety: filter overrides {lmbda, margin, margin_mode} (None values keep the checkpoint's).
+        safety: filter overrides {lmbda, margin, margin_mode, side_guard} (None values keep the checkpoint's).
         device: torch device of the networks.
     """
     from psp.models import make_agent

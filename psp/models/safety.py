@@ -16,10 +16,10 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 
 from psp.models.encoder import GridEncoder, activation_class
+from psp.sim.motion import BACKWARD, NO_MOVE, REGION_CORTICAL
 
-BACKWARD_ACTION = 1  # SPEC section 4
-SIDE_ACTIONS = (2, 9)  # first and last of +/-y, +/-z, +/-beta, +/-gamma (SPEC section 4)
-BONE_REGIONS_FROM = 2  # tip regions >= 2 are cortical, cancellous (psp.sim.motion.REGION_CORTICAL)
+BACKWARD_ACTION = BACKWARD  # SPEC section 4
+SIDE_ACTIONS = (BACKWARD + 1, NO_MOVE - 1)  # first and last of +/-y, +/-z, +/-beta, +/-gamma (SPEC section 4)
 
 
 class EnsembleLinear(nn.Module):
@@ -207,7 +207,7 @@ class SafetyFilter(TensorDictModuleBase):
     def guarded(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         """bool[*B]: a sideways or turning action while the tip is out of bone and the shaft in it."""
         side = (action >= SIDE_ACTIONS[0]) & (action <= SIDE_ACTIONS[1])
-        tip_out = self._per_sample(td, self.region_key).long() < BONE_REGIONS_FROM
+        tip_out = self._per_sample(td, self.region_key).long() < REGION_CORTICAL  # air or soft tissue
         return side & tip_out & (self._per_sample(td, self.penetration_key) > 0)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
