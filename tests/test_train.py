@@ -39,6 +39,8 @@ def test_default_config_composes_and_is_typed():
     assert cfg.protocol == "individual" and cfg.human == "Duke"
     assert cfg.safety.num_heads == 5 and cfg.safety.filter_during_training is False
     assert cfg.env is not None and cfg.anatomy.humans
+    # the individual recipe (experiments/individual_duke_cpu/RESULTS.md "Alignment")
+    assert cfg.algo.gae.gamma == 0.995 and list(cfg.env.approach_shaping) == [0.2, 30.0]
 
 
 @pytest.mark.parametrize(

@@ -10,10 +10,15 @@ env:
   num_envs: 32
   # potential-based approach shaping (docs/simulator.md): pays alignment with the GS while the
   # drill approaches; it telescopes, so it cannot be farmed. Not in the SPEC: set [0.0, 0.0] for
-  # the SPEC's reward. Measured in experiments/individual_duke_cpu/RESULTS.md (with it the Duke
-  # run reached 50 % of GS penetration at 0.37 M frames, without it 17 %).
-  approach_shaping: [0.2, 10.0]
+  # the SPEC's reward. Measured in experiments/individual_duke_cpu/RESULTS.md (with [0.2, 10] the
+  # Duke run reached 50 % of GS penetration at 0.37 M frames, without it 17 %; 30 per rad
+  # together with gamma 0.995 below lifts the policy from 82 to 93-96 % of the GS: "Alignment").
+  approach_shaping: [0.2, 30.0]
 algo:
+  # a longer discount: the drill can turn only in air, and at gamma 0.99 the steps that turning
+  # costs (each delays all later bone reward) outweighed what alignment paid (docs/training.md)
+  gae:
+    gamma: 0.995
   # start-pose curriculum (docs/training.md): starts blended towards the GS axis, falling
   # linearly to the SPEC's start distribution over the first half of training
   start_align: 1.0
