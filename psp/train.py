@@ -153,7 +153,7 @@ def take_rows(td: TensorDictBase, idx: torch.Tensor) -> TensorDictBase:
 # --- episodes -------------------------------------------------------------------------------
 
 
-def _get(td: TensorDictBase, key: str) -> torch.Tensor | None:
+def _get(td: TensorDictBase, key: str | tuple[str, ...]) -> torch.Tensor | None:
     """``td["next", key]`` or ``td[key]`` (per-step values), squeezed to the batch shape."""
     for k in (("next", key), key):
         value = td.get(k, None)
@@ -164,13 +164,10 @@ def _get(td: TensorDictBase, key: str) -> torch.Tensor | None:
 
 def _axis_angle(td: TensorDictBase) -> torch.Tensor | None:
     """float[N, T] rad: angle of the drill axis e_x to the GS direction after each step, from
-    the env's ("next", "privileged", "rot" / "gs_direction"); None when they are absent."""
-    for pre in (("next",), ()):
-        rot = td.get((*pre, "privileged", "rot"), None)
-        gs = td.get((*pre, "privileged", "gs_direction"), None)
-        if rot is not None and gs is not None:
-            return angle_to_gs(rot, gs)
-    return None
+    the env's "privileged" rot / gs_direction (read like every per-step key, ``_get``); None
+    when they are absent."""
+    rot, gs = _get(td, ("privileged", "rot")), _get(td, ("privileged", "gs_direction"))
+    return None if rot is None or gs is None else angle_to_gs(rot, gs)
 
 
 class EpisodeTracker:
