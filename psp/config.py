@@ -33,6 +33,24 @@ class EncoderConfig:
 
 
 @dataclass
+class SafetyEncoderConfig:
+    """The safety ensemble's own CNN: the ``EncoderConfig`` keys, each null = model.encoder's value.
+
+    A node of nulls rather than one null, so that a single key can be overridden on the command
+    line (``safety.encoder.channels=[32,64]``): OmegaConf cannot merge keys into a null node.
+    """
+
+    channels: list[int] | None = None
+    kernel_sizes: list[int] | None = None
+    strides: list[int] | None = None
+    paddings: list[int] | None = None
+    feature_dim: int | None = None
+    encoding: str | None = None
+    embedding_dim: int | None = None
+    activation: str | None = None
+
+
+@dataclass
 class ModelConfig:
     """Actor-critic (``psp.models.make_actor_critic``)."""
 
@@ -47,6 +65,16 @@ class ModelConfig:
 
 
 @dataclass
+class PoseStatesConfig:
+    """``psp.objectives.pose_states.GSPoseStates``: extra ensemble states around the GS lines."""
+
+    num_states: int = 0  # states added to every batch's safety epochs; 0 = off (the SPEC: experience only)
+    offset_mm: float = 4.0  # radius of the line's offset at the GS entry
+    tilt_rad: float = 0.15  # largest angle between the axis and the GS direction
+    depth_mm: list[float] = field(default_factory=lambda: [-20.0, 60.0])  # tip along the axis from the entry
+
+
+@dataclass
 class SafetyConfig:
     """Safety ensemble, its optimiser and the filter (SPEC section 9)."""
 
@@ -57,7 +85,15 @@ class SafetyConfig:
     # one own CNN per head (a deep ensemble): the heads share nothing, so their spread can grow on
     # inputs unlike the training data; K times the ensemble's CNN work (docs/training.md)
     independent_encoders: bool = False
-    encoder: EncoderConfig | None = None  # architecture of the own CNN; null = model.encoder's
+    # architecture of the own CNN: every null key (all by default) takes model.encoder's value;
+    # a null node (checkpoints before SafetyEncoderConfig) means the same
+    encoder: SafetyEncoderConfig | None = field(default_factory=SafetyEncoderConfig)
+    # the observation key the ensemble reads: "observation" (the actor's view) or "observation_fine"
+    # (the env's finer second view, env.fine_obs_shape; needs the ensemble's own CNN)
+    obs_key: str = "observation"
+    # extra training states drawn around the GS lines (l_safe depends on the state only; not in the
+    # SPEC, off by default; psp/objectives/pose_states.py, docs/training.md)
+    pose_states: PoseStatesConfig = field(default_factory=PoseStatesConfig)
     scale_mm: float = 100.0  # output scale of the heads; set to the env's l_max
     lr: float = 3e-4  # Adam learning rate of the ensemble's own optimiser
     max_grad_norm: float = 1.0  # gradient clipping of the ensemble

@@ -41,11 +41,14 @@ from psp.evaluation.metrics import angle_to_gs
 from psp.models import Agent, SafetyFilter, make_agent
 from psp.models.actor_critic import CRITIC_FEATURES_KEY, FEATURES_KEY
 from psp.objectives import PPO_LOSS_TERMS, WEIGHTS_KEY, SafetyEnsembleLoss, make_ppo_loss
+from psp.objectives.pose_states import GSPoseStates
+from psp.sim.motion import NO_MOVE
 
 log = logging.getLogger("psp.train")
 
 PPO_DIAGNOSTICS = ("entropy", "kl_approx", "clip_fraction", "explained_variance")
 INFO_KEYS = ("penetration_mm", "damage_mm")
+POSE_KEY = "pose_state"  # marks the safety rows drawn by safety.pose_states (not the policy's steps)
 
 
 # --- config ---------------------------------------------------------------------------------
@@ -385,14 +388,17 @@ class Trainer:
                 "frames_per_batch = num_envs x horizon avoids that", a.frames_per_batch,
                 a.frames_per_batch // n_env, int(horizon))
         self.grid_shape = tuple(int(s) for s in self.env.observation_spec["observation"].shape[-3:])
+        self.safety_grid_shape = self._safety_grid_shape(str(cfg.safety.obs_key))
         self.agent: Agent = make_agent(self.grid_shape, cfg.model, cfg.safety,
-                                       margin_by_region=forward_steps(cfg))
+                                       margin_by_region=forward_steps(cfg),
+                                       safety_grid_shape=self.safety_grid_shape)
         self.agent.modules().to(self.device)
         self.agent.filter.to(self.device)
         self.loss, self.gae = make_ppo_loss(self.agent.actor, self.agent.critic, self.agent.value,
                                             **OmegaConf.to_container(a.loss), **OmegaConf.to_container(a.gae))
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=a.lr, eps=a.adam_eps)
-        self.safety_loss = SafetyEnsembleLoss(self.agent.ensemble, seed=cfg.seed,
+        self.pose_states = self._make_pose_states()
+        self.safety_loss = SafetyEnsembleLoss(self.agent.ensemble, obs_key=str(cfg.safety.obs_key), seed=cfg.seed,
                                               expectile=float(cfg.safety.expectile))
         ens = self.agent.ensemble
         self.safety_params = list(ens.heads.parameters() if cfg.safety.share_encoder else ens.parameters())
@@ -424,6 +430,40 @@ class Trainer:
     def _num_envs(self) -> int | None:
         return None  # the env config decides (env.num_envs)
 
+    def _make_pose_states(self) -> GSPoseStates | None:
+        """``safety.pose_states``: a sampler of extra ensemble states around the GS lines (None when off)."""
+        ps = self.cfg.safety.pose_states
+        if int(ps.num_states) < 0:
+            raise ValueError(f"safety.pose_states.num_states must be >= 0 (0 = off), got {ps.num_states}")
+        if int(ps.num_states) == 0:
+            return None
+        env = make_env(self.cfg, self.instances, num_envs=int(ps.num_states), seed=int(self.cfg.seed) + 7919,
+                       augment=False)
+        return GSPoseStates(env, offset_mm=float(ps.offset_mm), tilt_rad=float(ps.tilt_rad),
+                            depth_mm=list(ps.depth_mm), seed=int(self.cfg.seed))
+
+    def _with_pose_states(self, flat: TensorDictBase) -> TensorDictBase:
+        """The rows the safety loss and the filter read, plus freshly drawn GS pose states
+        (``POSE_KEY`` marks them; their "action" is "no move", which the side guard never replaces)."""
+        extra = self.pose_states.sample().to(self.device)
+        m, n = extra.shape[0], flat.shape[0]
+        extra.set(WEIGHTS_KEY, self.safety_loss.draw_weights(m).to(self.device))
+        action = flat.get("action")
+        extra.set("action", torch.full((m, *action.shape[1:]), NO_MOVE, dtype=action.dtype, device=self.device))
+        base = flat.select(*extra.keys())
+        base.set(POSE_KEY, torch.zeros(n, dtype=torch.bool, device=self.device))
+        extra.set(POSE_KEY, torch.ones(m, dtype=torch.bool, device=self.device))
+        return torch.cat([base, extra])
+
+    def _safety_grid_shape(self, key: str) -> tuple[int, ...]:
+        """Cells of the grid the safety ensemble reads (``safety.obs_key``), from the env's spec."""
+        spec = self.env.observation_spec
+        if key not in spec.keys():
+            grids = [k for k in spec.keys() if str(k).startswith("observation")]
+            hint = " (set env.fine_obs_shape, e.g. [24,24,24], to get the fine view)" if key == "observation_fine" else ""
+            raise ValueError(f"safety.obs_key={key!r} is not an observation of this env; it has {grids}{hint}")
+        return tuple(int(s) for s in spec[key].shape[-3:])
+
     @staticmethod
     def _gs_table(instances: list) -> torch.Tensor | None:
         try:
@@ -440,6 +480,7 @@ class Trainer:
             "best": self.best,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "grid_shape": list(self.grid_shape),
+            "safety_grid_shape": list(self.safety_grid_shape),
             "modules": self.agent.modules().state_dict(),
             "optimizers": {"ppo": self.optim.state_dict(), "safety": self.safety_optim.state_dict()},
             "tracker": {"ret": self.tracker.ret, "unsafe": self.tracker.unsafe, "length": self.tracker.length},
@@ -457,9 +498,20 @@ class Trainer:
             )
         return state
 
+    def _check_safety_grid(self, state: dict[str, Any], path: str | Path) -> None:
+        """The checkpoint's ensemble saw the grid this run's ensemble reads (older ones: the actor's)."""
+        saved = list(state.get("safety_grid_shape", state.get("grid_shape", [])))
+        if saved != list(self.safety_grid_shape):
+            raise runs.CheckpointError(
+                f"checkpoint {path}'s safety ensemble was trained on grid {saved}, this run's reads "
+                f"{list(self.safety_grid_shape)} (safety.obs_key={self.cfg.safety.obs_key}): resume with the run's "
+                "own env.fine_obs_* and safety.obs_key"
+            )
+
     def load(self, path: Path) -> None:
         """Restore from a checkpoint (``CheckpointError`` when corrupt or incompatible)."""
         state = self._load_state(path)
+        self._check_safety_grid(state, path)
         runs.load_module_state(self.agent.modules(), state["modules"], str(path))
         try:
             self.optim.load_state_dict(state["optimizers"]["ppo"])
@@ -547,9 +599,10 @@ class Trainer:
                         record(k, out[k])
                 record("grad_norm", gn)
         filt = self.agent.filter
+        rows = self._with_pose_states(flat) if self.pose_states is not None and s.epochs > 0 else flat
         for _ in range(s.epochs):
-            for idx in torch.randperm(n, device=self.device).split(mb):
-                sub = take_rows(flat, idx)
+            for idx in torch.randperm(rows.shape[0], device=self.device).split(mb):
+                sub = take_rows(rows, idx)
                 out = self.safety_loss(sub)
                 self.safety_optim.zero_grad(set_to_none=True)
                 out["loss_safety"].backward()
@@ -561,7 +614,16 @@ class Trainer:
                     rule = (out["mean_mm"] - filt.lmbda * out["std_per_sample_mm"]) < filt.threshold(sub)
                     if filt.side_guard:
                         rule = rule | filt.guarded(sub, sub.get("action"))
-                record("would_intervene", rule.float())
+                    if POSE_KEY in sub.keys():  # the rate is of the policy's own steps
+                        pose = sub.get(POSE_KEY)
+                        err = out["mean_mm"] - sub.get("safe_distance").reshape(-1)
+                        if bool(pose.any()):
+                            record("pose_mse", err[pose].pow(2))
+                        if not bool(pose.all()):
+                            record("policy_mse", err[~pose].pow(2))
+                        rule = rule[~pose]
+                if rule.numel():
+                    record("would_intervene", rule.float())
         metrics = {f"train/{k}": _mean(terms[k]) for k in (*PPO_LOSS_TERMS, *PPO_DIAGNOSTICS, "grad_norm") if k in terms}
         metrics["train/lr"] = a.lr * factor
         metrics["train/actor_warmup"] = float(warmup)
@@ -569,6 +631,11 @@ class Trainer:
         metrics["safety/mse"] = _mean(terms.get("mse_mm2", []))
         metrics["safety/rmse_mm"] = math.sqrt(metrics["safety/mse"]) if terms.get("mse_mm2") else float("nan")
         metrics["safety/std_mm"] = _mean(terms.get("std_mm", []))
+        # with safety.pose_states, safety/mse covers every row the ensemble trains on; these split the
+        # ensemble mean's error into the pose states' and the policy's own steps'
+        for part in ("pose", "policy"):
+            if terms.get(f"{part}_mse"):
+                metrics[f"safety/{part}_rmse_mm"] = math.sqrt(_mean(terms[f"{part}_mse"]))
         if "filter_intervened" in data.keys():
             metrics["safety/intervention_rate"] = float(data["filter_intervened"].float().mean())
         else:  # the filter is off in the rollouts: how often it would have acted

@@ -19,6 +19,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from psp import runs
+from psp.evaluation.evaluator import evaluate_agent, load_agent
 from psp.models import make_agent
 from psp.train import prepare_run, resolve_protocol, train, typed
 
@@ -43,9 +44,26 @@ def test_default_config_composes_and_is_typed():
     assert cfg.algo.gae.gamma == 0.995 and list(cfg.env.approach_shaping) == [0.2, 30.0]
 
 
+def test_safety_encoder_keys_override_the_models_one_by_one():
+    """safety.encoder is a node of nulls (each = model.encoder's value), so one key can be set on
+    the command line; an old checkpoint's null node means model.encoder's CNN."""
+    cfg = typed(_compose("+experiment=individual", "human=Duke", "safety.encoder.channels=[32,64]"))
+    agent = make_agent((32, 32, 16), cfg.model, cfg.safety)
+    convs = [m for m in agent.ensemble.encoder.modules() if isinstance(m, torch.nn.Conv3d)]
+    assert [c.out_channels for c in convs] == [32, 64]
+    assert [c.kernel_size[0] for c in convs] == list(cfg.model.encoder.kernel_sizes)  # the rest: model.encoder's
+    actor = [m for m in agent.actor.modules() if isinstance(m, torch.nn.Conv3d)]
+    assert [c.out_channels for c in actor] == list(cfg.model.encoder.channels)
+    cfg.safety.encoder = None
+    plain = make_agent((32, 32, 16), cfg.model, cfg.safety)
+    assert [m.out_channels for m in plain.ensemble.encoder.modules() if isinstance(m, torch.nn.Conv3d)] == \
+        list(cfg.model.encoder.channels)
+
+
 @pytest.mark.parametrize(
     ("override", "key"),
-    [("algo.lrr=1", "lrr"), ("safety.num_head=3", "num_head"), ("model.encoder.chanels=[1]", "chanels")],
+    [("algo.lrr=1", "lrr"), ("safety.num_head=3", "num_head"), ("model.encoder.chanels=[1]", "chanels"),
+     ("safety.encoder.chanels=[1]", "chanels")],
 )
 def test_typo_fails_naming_the_key(override, key):
     with pytest.raises(ConfigCompositionException) as err:
@@ -206,6 +224,39 @@ def test_init_from_a_run_trains_only_the_safety_ensemble(smoke_run, tmp_path):
     assert state["config"]["safety"]["expectile"] == 0.25
     with pytest.raises(ValueError, match="exclude each other"):
         prepare_run(_compose("+experiment=smoke", f"resume={run_dir}", f"init_from={run_dir}"), tmp_path / "x")
+
+
+def test_safety_ensemble_on_the_fine_view_with_pose_states(smoke_run, tmp_path):
+    """safety.obs_key=observation_fine: the ensemble's own CNN reads the env's finer second view;
+    the checkpoint records that grid, and psp.evaluation rebuilds and runs the filter on it.
+    safety.pose_states adds states drawn around the GS lines to every batch's safety epochs."""
+    run_dir, _ = smoke_run
+    new_dir = tmp_path / "fine"
+    out = _run(["+experiment=smoke", f"init_from={run_dir}", "algo.train_policy=false", "algo.total_frames=1024",
+                "env.fine_obs_shape=[8,8,8]", "env.fine_obs_cell=4.0", "safety.obs_key=observation_fine",
+                "safety.pose_states.num_states=64", "safety.side_guard=true",
+                f"hydra.run.dir={new_dir}", "logger.mode=disabled"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    state = runs.load_checkpoint(new_dir)
+    assert state["grid_shape"] == [16, 16, 8] and state["safety_grid_shape"] == [8, 8, 8]
+    assert json.loads((new_dir / "eval.json").read_text())["with_filter"]["safe_rate"] >= 0
+    metrics = runs.read_metrics(new_dir)
+    rate = metrics["safety/intervention_rate"][1]
+    for part in ("pose", "policy"):
+        rmse = metrics[f"safety/{part}_rmse_mm"][1]
+        assert len(rmse) == 2 and all(0 < v < 100 for v in rmse), part
+    assert all(0 <= v <= 1 for v in rate)
+    loaded = load_agent(new_dir / "checkpoints" / "last.pt")
+    assert loaded.agent.ensemble.encoder.grid_shape == (8, 8, 8)
+    result = evaluate_agent(loaded, episodes=4, num_envs=4, filter_mode="with")
+    assert result.summary and all(row["episodes"] == 4 for row in result.summary)
+    # the fine view must exist, and a shared encoder cannot read another grid
+    with pytest.raises(ValueError, match="not an observation of this env.*env.fine_obs_shape"):
+        train(prepare_run(_compose("+experiment=smoke", "safety.obs_key=observation_fine"), tmp_path / "x",
+                          overrides=["logger.mode=disabled"]), tmp_path / "x")
+    cfg = _compose("+experiment=smoke", "safety.share_encoder=true", "safety.obs_key=observation_fine")
+    with pytest.raises(ValueError, match="share_encoder=true reads the actor's features"):
+        make_agent((16, 16, 8), cfg.model, cfg.safety, safety_grid_shape=(8, 8, 8))
 
 
 # --- learning -------------------------------------------------------------------------------

@@ -35,6 +35,11 @@ observation: true
 obs_shape: [100, 100, 20]
 obs_cell: 5.0
 obs_center: [0.0, 0.0, 0.0]
+# optional finer second view (not in the SPEC; null = off): "observation_fine", the same points
+# and drill in a smaller box of smaller cells, for the safety ensemble (safety.obs_key)
+fine_obs_shape: null
+fine_obs_cell: 2.0
+fine_obs_center: [0.0, 0.0, 0.0]
 surface_stride: 1          # every column of U_cor
 surface_noise_std: 1.0
 surface_noise_uniform: 2.0

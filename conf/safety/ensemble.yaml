@@ -4,7 +4,21 @@ hidden: [128, 128]
 activation: elu
 share_encoder: false       # true: read the actor's CNN features (detached)
 independent_encoders: false  # true: one own CNN per head (a deep ensemble, K x the CNN work)
-encoder: null              # own CNN's architecture; null = the same as model.encoder
+encoder:                   # own CNN's architecture; a null key takes model.encoder's value
+  channels: null           # e.g. safety.encoder.channels=[32,64]
+  kernel_sizes: null
+  strides: null
+  paddings: null
+  feature_dim: null
+  encoding: null
+  embedding_dim: null
+  activation: null
+obs_key: observation       # observation | observation_fine (the env's finer view, env.fine_obs_shape)
+pose_states:               # extra ensemble states around the GS lines each batch (not in the SPEC)
+  num_states: 0            # 0 = off: the heads learn from the experience only
+  offset_mm: 4.0           # line offset at the GS entry, uniform in a disc of this radius
+  tilt_rad: 0.15           # axis tilt from the GS direction
+  depth_mm: [-20.0, 60.0]  # tip position along the axis from the GS entry (+ = into bone)
 scale_mm: 100.0            # heads predict l_safe / scale_mm; = env l_max
 lr: 3.0e-4
 max_grad_norm: 1.0

@@ -8,11 +8,18 @@
 Keys, specs and semantics: docs/environment.md.
 """
 
-from psp.envs.drill_env import FLOAT_INFO_KEYS, INFO_KEYS, PRIVILEGED_KEY, PRIVILEGED_KEYS, DrillEnv
+from psp.envs.drill_env import (
+    FINE_OBS_KEY,
+    FLOAT_INFO_KEYS,
+    INFO_KEYS,
+    PRIVILEGED_KEY,
+    PRIVILEGED_KEYS,
+    DrillEnv,
+)
 from psp.envs.factory import ENV_KEYS, build_sampler, make_env, split_env_config
 
 __all__ = ["DrillEnv", "make_env", "build_sampler", "split_env_config", "DrillVectorEnv", "ENV_KEYS",
-           "INFO_KEYS", "FLOAT_INFO_KEYS", "PRIVILEGED_KEY", "PRIVILEGED_KEYS"]
+           "INFO_KEYS", "FLOAT_INFO_KEYS", "PRIVILEGED_KEY", "PRIVILEGED_KEYS", "FINE_OBS_KEY"]
 
 
 def __getattr__(name: str):

@@ -11,6 +11,8 @@ once in ``_make_specs``. Keys (N = num_envs; all per-env scalars carry a trailin
 
     observation      uint8[N, X, Y, Z] in {0, 1, 2}  (0 empty, 1 drill, 2 surface point; absent
                      when SimConfig.observation is False)
+    observation_fine uint8[N, *fine_obs_shape]        the same points and drill in the finer box of
+                     SimConfig.fine_obs_shape / fine_obs_cell / fine_obs_center (absent when off)
     action           int64[N] in 0..10                (psp.sim.motion: 0 forward ... 10 no move)
     reward           float[N, 1]                      r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover + r_align
     cost             float[N, 1] in {0, 1}            c_t = 1 - safe_t  (an observation key, see below)
@@ -31,7 +33,8 @@ once in ``_make_specs``. Keys (N = num_envs; all per-env scalars carry a trailin
 Everything except reward and done flags lives in the observation spec, so after a step TorchRL's
 ``step_mdp`` carries it to the root: the root's "safe_distance", "tip_region" and "cost"
 always describe the state whose "observation" sits beside them (what the safety filter and
-the safety loss read). A learning agent must read only "observation"; "privileged" is the
+the safety loss read). A learning agent must read only "observation" (and "observation_fine");
+"privileged" is the
 simulator's ground truth.
 
 Resets: ``tensordict["_reset"]`` bool[N, 1] resets only the masked envs (``Simulator.reset``
@@ -62,6 +65,7 @@ from psp.sim import InstanceSampler, SimConfig, SimState, Simulator
 from psp.sim.motion import NUM_ACTIONS, REGION_NAMES
 
 PRIVILEGED_KEY = "privileged"
+FINE_OBS_KEY = "observation_fine"
 PRIVILEGED_KEYS: tuple[str, ...] = ("tip", "rot", "gs_entry", "gs_exit", "gs_direction")
 #: float[N, 1] per-step values copied from the simulator's outputs (same names)
 FLOAT_INFO_KEYS: tuple[str, ...] = (
@@ -151,6 +155,8 @@ class DrillEnv(EnvBase):
         obs = {}
         if cfg.observation:
             obs["observation"] = Bounded(low=0, high=2, shape=(n, *cfg.obs_shape), dtype=torch.uint8, device=dev)
+        if self.sim.fine_obs_shape is not None:
+            obs[FINE_OBS_KEY] = Bounded(low=0, high=2, shape=(n, *self.sim.fine_obs_shape), dtype=torch.uint8, device=dev)
         obs["cost"] = Bounded(low=0.0, high=1.0, shape=one, dtype=torch.float32, device=dev)
         obs["safe_distance"] = Bounded(low=0.0, high=float(cfg.l_max), shape=one, dtype=torch.float32, device=dev)
         for k in FLOAT_INFO_KEYS[2:]:
@@ -181,8 +187,9 @@ class DrillEnv(EnvBase):
         """Simulator outputs -> the env's TensorDict [N] (reward and done flags included)."""
         n = self.num_envs
         td = {}
-        if "observation" in out:
-            td["observation"] = out["observation"]
+        for key in ("observation", FINE_OBS_KEY):
+            if key in out:
+                td[key] = out[key]
         for k in FLOAT_INFO_KEYS:
             td[k] = out[k].float().reshape(n, 1)
         td["tip_region"] = out["tip_region"].long().reshape(n, 1)

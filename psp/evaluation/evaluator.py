@@ -158,7 +158,10 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
     if over:
         cfg = OmegaConf.merge(cfg, {"safety": over})
     grid_shape = tuple(int(s) for s in state["grid_shape"])
-    agent = make_agent(grid_shape, cfg.model, cfg.safety, margin_by_region=forward_steps(cfg))
+    # the ensemble's own grid (safety.obs_key's); checkpoints before the fine view had only one
+    safety_shape = tuple(int(s) for s in state.get("safety_grid_shape", grid_shape))
+    agent = make_agent(grid_shape, cfg.model, cfg.safety, margin_by_region=forward_steps(cfg),
+                       safety_grid_shape=safety_shape)
     runs.load_module_state(agent.modules(), state["modules"], str(path))
     agent.modules().to(device).eval()
     agent.filter.to(device)

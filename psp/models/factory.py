@@ -67,6 +67,7 @@ def make_agent(
     margin_by_region: Sequence[float] | None = None,
     num_actions: int = NUM_ACTIONS,
     obs_key: str = OBS_KEY,
+    safety_grid_shape: Sequence[int] | None = None,
 ) -> Agent:
     """Build the agent for an observation grid of ``grid_shape`` = (X, Y, Z) cells.
 
@@ -77,6 +78,8 @@ def make_agent(
             encoder, scale_mm, lmbda, margin, margin_mode, ...).
         margin_by_region: forward step (mm) per tip-region index, needed when
             ``safety.margin_mode == "forward_step"``.
+        safety_grid_shape: cells of the grid the ensemble reads (``safety.obs_key``, e.g. the
+            env's fine view); None = ``grid_shape`` (the ensemble reads the actor's view).
     """
     enc_kwargs = _as_kwargs(model.encoder)
 
@@ -97,13 +100,19 @@ def make_agent(
     if safety.share_encoder and independent:
         raise ValueError("safety.share_encoder=true and safety.independent_encoders=true exclude each other: "
                          "per-head encoders are the ensemble's own CNNs")
-    own = _as_kwargs(safety.encoder) if safety.encoder is not None else enc_kwargs
+    safety_key = str(getattr(safety, "obs_key", obs_key))
+    if safety.share_encoder and safety_key != obs_key:
+        raise ValueError(f"safety.share_encoder=true reads the actor's features of {obs_key!r}, but safety.obs_key is "
+                         f"{safety_key!r}: set safety.share_encoder=false (an own CNN) or safety.obs_key={obs_key}")
+    safety_shape = grid_shape if safety_grid_shape is None else safety_grid_shape
+    # the ensemble's own CNN: model.encoder's keywords, with those safety.encoder sets
+    own = {**enc_kwargs, **{k: v for k, v in _as_kwargs(safety.encoder or {}).items() if v is not None}}
     if safety.share_encoder:
         encoder = ac.encoder  # the actor's GridEncoder (features detached)
     elif independent:
-        encoder = [GridEncoder(grid_shape, **own) for _ in range(int(safety.num_heads))]
+        encoder = [GridEncoder(safety_shape, **own) for _ in range(int(safety.num_heads))]
     else:
-        encoder = GridEncoder(grid_shape, **own)
+        encoder = GridEncoder(safety_shape, **own)
     ensemble = SafetyEnsemble(
         encoder,
         num_heads=int(safety.num_heads),
@@ -126,4 +135,4 @@ def make_agent(
     filt = SafetyFilter(lmbda=float(safety.lmbda), margin=float(safety.margin), margin_by_region=table,
                         side_guard=bool(getattr(safety, "side_guard", False)))
     return Agent(actor=ac.actor, critic=ac.critic, value=ac.value, ensemble=ensemble,
-                 safety=make_safety_module(ensemble, obs_key), filter=filt)
+                 safety=make_safety_module(ensemble, safety_key), filter=filt)

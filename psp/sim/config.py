@@ -68,6 +68,12 @@ class SimConfig:
     obs_shape: tuple[int, int, int] = (32, 32, 16)  # cells along e_x, e_y, e_z of B
     obs_cell: float = 4.0  # cell edge, mm
     obs_center: tuple[float, float, float] = (32.0, 0.0, 0.0)  # box centre in B (mm from the tip)
+    # optional second, finer view (not in the SPEC; null = off): the same points and drill in a
+    # smaller box of smaller cells, written as "observation_fine" (the safety ensemble can read it,
+    # safety.obs_key; docs/simulator.md, "Fine view")
+    fine_obs_shape: tuple[int, int, int] | None = None  # cells along e_x, e_y, e_z of B
+    fine_obs_cell: float = 2.0  # cell edge, mm
+    fine_obs_center: tuple[float, float, float] = (0.0, 0.0, 0.0)  # box centre in B (mm from the tip)
     surface_stride: int = 1  # keep every k-th (x, z) column of U_cor (1 = all)
     surface_noise_std: float = 1.0  # per-point Gaussian noise, mm (drawn once per episode)
     surface_noise_uniform: float = 2.0  # per-point uniform noise in [-u, u] mm
@@ -93,6 +99,9 @@ class SimConfig:
         self.approach_shaping = tuple(float(w) for w in self.approach_shaping)  # type: ignore[assignment]
         self.obs_shape = tuple(int(v) for v in self.obs_shape)  # type: ignore[assignment]
         self.obs_center = tuple(float(v) for v in self.obs_center)  # type: ignore[assignment]
+        if self.fine_obs_shape is not None:
+            self.fine_obs_shape = tuple(int(v) for v in self.fine_obs_shape)  # type: ignore[assignment]
+        self.fine_obs_center = tuple(float(v) for v in self.fine_obs_center)  # type: ignore[assignment]
         self.start_offset = tuple(float(v) for v in self.start_offset)  # type: ignore[assignment]
         self.start_height = tuple(float(v) for v in self.start_height)  # type: ignore[assignment]
         self.start_tilt_deg = tuple(float(v) for v in self.start_tilt_deg)  # type: ignore[assignment]
@@ -127,6 +136,14 @@ class SimConfig:
             problems.append(f"obs_cell must be > 0 mm, got {self.obs_cell}")
         if len(self.obs_center) != 3:
             problems.append(f"obs_center must be 3 mm values (B frame), got {self.obs_center}")
+        if self.fine_obs_shape is not None and (len(self.fine_obs_shape) != 3 or min(self.fine_obs_shape) < 1):
+            problems.append(f"fine_obs_shape must be 3 positive cell counts or null (off), got {self.fine_obs_shape}")
+        if not self.fine_obs_cell > 0:
+            problems.append(f"fine_obs_cell must be > 0 mm, got {self.fine_obs_cell}")
+        if len(self.fine_obs_center) != 3:
+            problems.append(f"fine_obs_center must be 3 mm values (B frame), got {self.fine_obs_center}")
+        if self.fine_obs_shape is not None and not self.observation:
+            problems.append("fine_obs_shape needs observation=true (the fine view is a second observation)")
         if self.surface_stride < 1:
             problems.append(f"surface_stride must be >= 1, got {self.surface_stride}")
         for name in ("surface_noise_std", "surface_noise_uniform", "surface_rigid_std"):

@@ -228,6 +228,8 @@ class Simulator:
         self._region_of_label = torch.tensor(LABEL_TO_REGION, dtype=torch.int64)
         self._weights = torch.tensor(cfg.reward_weights, dtype=torch.float32)
         self.cells = DrillCells(cfg.obs_shape, cfg.obs_cell, cfg.obs_center, cfg.drill_length) if cfg.observation else None
+        self.fine_cells = (DrillCells(cfg.fine_obs_shape, cfg.fine_obs_cell, cfg.fine_obs_center, cfg.drill_length)
+                           if cfg.observation and cfg.fine_obs_shape is not None else None)
         if cfg.compile:
             self._ahead_fn = torch.compile(ahead_pass, dynamic=False)
             self._drill_fn = torch.compile(drill_pass, dynamic=False)
@@ -254,8 +256,9 @@ class Simulator:
             setattr(self, name, getattr(self, name).to(self.device))
         self._disks = [t.to(self.device) for t in self._disks]
         self._scratch = self._scratch.to(self.device)
-        if self.cells is not None:
-            self.cells.to(self.device)
+        for cells in (self.cells, self.fine_cells):
+            if cells is not None:
+                cells.to(self.device)
         return self
 
     def _pick_native(self) -> bool:
@@ -281,6 +284,11 @@ class Simulator:
     @property
     def obs_shape(self) -> tuple[int, int, int] | None:
         return self.config.obs_shape if self.config.observation else None
+
+    @property
+    def fine_obs_shape(self) -> tuple[int, int, int] | None:
+        """Cells of the fine view ("observation_fine"), None when it is off."""
+        return self.fine_cells.shape if self.fine_cells is not None else None
 
     def state_bytes_per_drill(self) -> int:
         """Bytes of state per drill: pose and scalars, the damage record, the episode's surface points."""
@@ -647,13 +655,19 @@ class Simulator:
         }
         if self.cells is not None:
             out["observation"] = self.observe(st)
+        if self.fine_cells is not None:
+            out["observation_fine"] = self.observe(st, fine=True)
         return out
 
-    def observe(self, state: SimState) -> torch.Tensor:
-        """uint8[N, X, Y, Z] observation of the current poses (SPEC 7)."""
-        if self.cells is None:
-            raise RuntimeError("the observation is switched off (SimConfig.observation = False)")
-        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, self.cells)
+    def observe(self, state: SimState, fine: bool = False) -> torch.Tensor:
+        """uint8[N, X, Y, Z] observation of the current poses (SPEC 7); ``fine``: the fine view's
+        uint8[N, *fine_obs_shape] of the same points and drill (``SimConfig.fine_obs_shape``)."""
+        cells = self.fine_cells if fine else self.cells
+        if cells is None:
+            what = "the fine view is off (SimConfig.fine_obs_shape = None)" if fine else \
+                "the observation is switched off (SimConfig.observation = False)"
+            raise RuntimeError(what)
+        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells)
 
 
 __all__ = ["Simulator", "SimConfig", "InstanceSampler", "SimState", "OUTPUT_KEYS"]

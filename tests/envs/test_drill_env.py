@@ -10,7 +10,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
 from psp.anatomy.instance import GoldStandard, Instance
-from psp.envs import INFO_KEYS, PRIVILEGED_KEY, PRIVILEGED_KEYS, DrillEnv
+from psp.envs import FINE_OBS_KEY, INFO_KEYS, PRIVILEGED_KEY, PRIVILEGED_KEYS, DrillEnv
 from psp.policies import RandomPolicy
 from psp.sim.frames import frame_from_direction
 from tests.envs.anatomy import direction, tilted_pedicle
@@ -53,6 +53,15 @@ def test_spec_shapes_and_keys(instances):
     assert torch.allclose(td[PRIVILEGED_KEY, "gs_entry"], torch.tensor(gs.entry, dtype=torch.float32).expand(4, 3))
     assert torch.allclose(td[PRIVILEGED_KEY, "gs_direction"], torch.tensor(direction(), dtype=torch.float32).expand(4, 3),
                           atol=1e-5)
+
+
+def test_fine_view_is_an_observation_key(instances):
+    env = make(instances, n=2, fine_obs_shape=(6, 4, 4), fine_obs_cell=2.0)
+    check_env_specs(env, seed=0)
+    assert env.observation_spec[FINE_OBS_KEY].shape == (2, 6, 4, 4)
+    td = env.rollout(3)
+    assert td[FINE_OBS_KEY].shape == (2, 3, 6, 4, 4) and td["next", FINE_OBS_KEY].dtype == torch.uint8
+    assert FINE_OBS_KEY not in make(instances).observation_spec.keys()  # off by default
 
 
 def test_observation_off_and_not_privileged(instances):

@@ -205,6 +205,46 @@ def test_bad_config_is_refused(inst):
         Simulator(inst, horizont=3)
     with pytest.raises(ValueError, match="at least one"):
         Simulator([])
+    with pytest.raises(ValueError, match="fine_obs_shape must be 3"):
+        SimConfig(fine_obs_shape=(8, 8))
+    with pytest.raises(ValueError, match="fine_obs_shape needs observation=true"):
+        SimConfig(observation=False, fine_obs_shape=(8, 8, 8))
+
+
+def test_fine_view_refines_the_main_view_exactly(inst):
+    """A fine view over the main view's box with half its cells: every main cell is the max of its
+    2 x 2 x 2 fine cells (a surface point lies in one child; the drill meets a cell iff it meets a
+    child; 2 = surface outranks 1 = drill in both), at every step of a random rollout."""
+    main = dict(obs_shape=(8, 8, 4), obs_cell=8.0, obs_center=(16.0, 0.0, 0.0))
+    fine = Simulator(inst, SimConfig(**main, fine_obs_shape=(16, 16, 8), fine_obs_cell=4.0,
+                                     fine_obs_center=(16.0, 0.0, 0.0)))
+    assert fine.fine_obs_shape == (16, 16, 8)
+    _, outs = rollout(fine, 3, n=6, steps=6)
+    for out in outs:
+        f = out["observation_fine"]
+        assert f.shape == (6, 16, 16, 8) and f.dtype == torch.uint8
+        pooled = f.reshape(6, 8, 2, 8, 2, 4, 2).amax(dim=(2, 4, 6))
+        assert torch.equal(pooled, out["observation"])
+    assert any((o["observation_fine"] == 2).any() for o in outs) and (outs[0]["observation_fine"] == 1).any()
+    # the main view is unchanged by the second one (same seed, same rollout without it)
+    _, plain = rollout(Simulator(inst, SimConfig(**main)), 3, n=6, steps=6)
+    assert all(torch.equal(a["observation"], b["observation"]) and "observation_fine" not in b
+               for a, b in zip(outs, plain, strict=True))
+    with pytest.raises(RuntimeError, match="fine view is off"):
+        Simulator(inst, SimConfig(**main)).observe(fine.initial_state(1, torch.Generator())[0], fine=True)
+
+
+def test_fine_view_shifted_box_worked_by_hand(inst):
+    """A 10 x 8 x 8 box of 2 mm cells centred 10 mm behind the tip spans x in [-20, 0] mm (all on
+    the drill's [-200, 0]) and y, z in [-8, 8] mm. The drill (radius D/2 = 3.19 mm) meets the (y, z)
+    cells 2..5 of each axis: their rectangles' nearest points are at most (2, 2) mm from the axis,
+    2.83 mm; cells 1 and 6 start 4 mm away."""
+    sim = Simulator(inst, SimConfig(obs_shape=(8, 8, 4), obs_cell=8.0, fine_obs_shape=(10, 8, 8), fine_obs_cell=2.0,
+                                    fine_obs_center=(-10.0, 0.0, 0.0)))
+    drill = sim.fine_cells.grid(torch.tensor([0.5 * D]))[0]
+    want = torch.zeros(10, 8, 8, dtype=torch.uint8)
+    want[:, 2:6, 2:6] = 1
+    assert torch.equal(drill, want)
 
 
 @pytest.mark.slow
