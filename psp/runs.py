@@ -125,6 +125,12 @@ def save_checkpoint(run_dir: str | Path, which: str, state: Mapping[str, Any]) -
     return atomic_torch_save(dict(state), checkpoint_path(run_dir, which))
 
 
+def safety_grid_shape(state: dict[str, Any]) -> list[int]:
+    """Cells of the grid a checkpoint's safety ensemble reads (``safety.obs_key``); checkpoints
+    from before the fine view have one grid for both networks."""
+    return [int(s) for s in state.get("safety_grid_shape", state["grid_shape"])]
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a checkpoint written by ``save_checkpoint``; a clear ``CheckpointError`` otherwise."""
     path = Path(path)

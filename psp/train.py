@@ -39,16 +39,18 @@ from psp import runs
 from psp.config import PROTOCOLS, TrainConfig
 from psp.evaluation.metrics import angle_to_gs
 from psp.models import Agent, SafetyFilter, make_agent
-from psp.models.actor_critic import CRITIC_FEATURES_KEY, FEATURES_KEY
+from psp.models.actor_critic import CRITIC_FEATURES_KEY, FEATURES_KEY, OBS_KEY
 from psp.objectives import PPO_LOSS_TERMS, WEIGHTS_KEY, SafetyEnsembleLoss, make_ppo_loss
 from psp.objectives.pose_states import GSPoseStates
 from psp.sim.motion import NO_MOVE
+from psp.sim.observation import FINE_OBS_KEY
 
 log = logging.getLogger("psp.train")
 
 PPO_DIAGNOSTICS = ("entropy", "kl_approx", "clip_fraction", "explained_variance")
 INFO_KEYS = ("penetration_mm", "damage_mm")
 POSE_KEY = "pose_state"  # marks the safety rows drawn by safety.pose_states (not the policy's steps)
+POSE_SEED_OFFSET = 104_729  # the pose sampler's seed is cfg.seed + this (+ 1000 x batches on resume)
 
 
 # --- config ---------------------------------------------------------------------------------
@@ -435,12 +437,12 @@ class Trainer:
         ps = self.cfg.safety.pose_states
         if int(ps.num_states) < 0:
             raise ValueError(f"safety.pose_states.num_states must be >= 0 (0 = off), got {ps.num_states}")
-        if int(ps.num_states) == 0:
+        if int(ps.num_states) == 0 or int(self.cfg.safety.epochs) == 0:
             return None
-        env = make_env(self.cfg, self.instances, num_envs=int(ps.num_states), seed=int(self.cfg.seed) + 7919,
-                       augment=False)
-        return GSPoseStates(env, offset_mm=float(ps.offset_mm), tilt_rad=float(ps.tilt_rad),
-                            depth_mm=list(ps.depth_mm), seed=int(self.cfg.seed))
+        env = make_env(self.cfg, self.instances, num_envs=int(ps.num_states), seed=0, augment=False)
+        # its own seed stream (the safety loss's generator is seeded with cfg.seed)
+        return GSPoseStates(env, offset_mm=float(ps.offset_mm), tilt_rad=float(ps.tilt_rad), depth_mm=list(ps.depth_mm),
+                            seed=int(self.cfg.seed) + POSE_SEED_OFFSET, obs_key=str(self.cfg.safety.obs_key))
 
     def _with_pose_states(self, flat: TensorDictBase) -> TensorDictBase:
         """The rows the safety loss and the filter read, plus freshly drawn GS pose states
@@ -458,10 +460,11 @@ class Trainer:
     def _safety_grid_shape(self, key: str) -> tuple[int, ...]:
         """Cells of the grid the safety ensemble reads (``safety.obs_key``), from the env's spec."""
         spec = self.env.observation_spec
-        if key not in spec.keys():
-            grids = [k for k in spec.keys() if str(k).startswith("observation")]
-            hint = " (set env.fine_obs_shape, e.g. [24,24,24], to get the fine view)" if key == "observation_fine" else ""
-            raise ValueError(f"safety.obs_key={key!r} is not an observation of this env; it has {grids}{hint}")
+        grids = [k for k in (OBS_KEY, FINE_OBS_KEY) if k in spec.keys()]
+        if key not in grids:
+            hint = (" (set env.fine_obs_shape, e.g. env.fine_obs_shape=[64,16,16] with the presets' 2 mm cells "
+                    "from 92 mm behind the tip, to get the fine view)") if key == FINE_OBS_KEY else ""
+            raise ValueError(f"safety.obs_key={key!r} is not an observation grid of this env; it has {grids}{hint}")
         return tuple(int(s) for s in spec[key].shape[-3:])
 
     @staticmethod
@@ -500,7 +503,7 @@ class Trainer:
 
     def _check_safety_grid(self, state: dict[str, Any], path: str | Path) -> None:
         """The checkpoint's ensemble saw the grid this run's ensemble reads (older ones: the actor's)."""
-        saved = list(state.get("safety_grid_shape", state.get("grid_shape", [])))
+        saved = runs.safety_grid_shape(state)
         if saved != list(self.safety_grid_shape):
             raise runs.CheckpointError(
                 f"checkpoint {path}'s safety ensemble was trained on grid {saved}, this run's reads "
@@ -530,6 +533,8 @@ class Trainer:
             self.safety_loss.generator.set_state(state["safety_rng"])
         # a fresh env seed so that a resumed run does not replay the episodes of its start
         self.env.set_seed(int(self.cfg.seed) + 1000 * self.batches)
+        if self.pose_states is not None:
+            self.pose_states.set_seed(int(self.cfg.seed) + POSE_SEED_OFFSET + 1000 * self.batches)
         log.info("resumed from %s at %d frames (%d batches)", path, self.frames, self.batches)
 
     def init_from(self, source: str | Path) -> None:
@@ -581,6 +586,14 @@ class Trainer:
         def record(name: str, value: torch.Tensor) -> None:
             terms.setdefault(name, []).append(float(value.detach().mean()))
 
+        sums: dict[str, list[float]] = {}
+
+        def tally(name: str, values: torch.Tensor) -> None:
+            # sum and count over minibatches of varying composition: the mean is over rows
+            acc = sums.setdefault(name, [0.0, 0.0])
+            acc[0] += float(values.detach().sum())
+            acc[1] += values.numel()
+
         params = list(self.loss.parameters())
         warmup = self.frames < a.actor_warmup_frames
         for _ in range(a.ppo_epochs if a.train_policy else 0):
@@ -599,7 +612,7 @@ class Trainer:
                         record(k, out[k])
                 record("grad_norm", gn)
         filt = self.agent.filter
-        rows = self._with_pose_states(flat) if self.pose_states is not None and s.epochs > 0 else flat
+        rows = self._with_pose_states(flat) if self.pose_states is not None else flat
         for _ in range(s.epochs):
             for idx in torch.randperm(rows.shape[0], device=self.device).split(mb):
                 sub = take_rows(rows, idx)
@@ -616,14 +629,11 @@ class Trainer:
                         rule = rule | filt.guarded(sub, sub.get("action"))
                     if POSE_KEY in sub.keys():  # the rate is of the policy's own steps
                         pose = sub.get(POSE_KEY)
-                        err = out["mean_mm"] - sub.get("safe_distance").reshape(-1)
-                        if bool(pose.any()):
-                            record("pose_mse", err[pose].pow(2))
-                        if not bool(pose.all()):
-                            record("policy_mse", err[~pose].pow(2))
+                        err2 = (out["mean_mm"] - sub.get("safe_distance").reshape(-1)).pow(2)
+                        tally("pose_mse", err2[pose])
+                        tally("policy_mse", err2[~pose])
                         rule = rule[~pose]
-                if rule.numel():
-                    record("would_intervene", rule.float())
+                tally("would_intervene", rule.float())
         metrics = {f"train/{k}": _mean(terms[k]) for k in (*PPO_LOSS_TERMS, *PPO_DIAGNOSTICS, "grad_norm") if k in terms}
         metrics["train/lr"] = a.lr * factor
         metrics["train/actor_warmup"] = float(warmup)
@@ -634,12 +644,14 @@ class Trainer:
         # with safety.pose_states, safety/mse covers every row the ensemble trains on; these split the
         # ensemble mean's error into the pose states' and the policy's own steps'
         for part in ("pose", "policy"):
-            if terms.get(f"{part}_mse"):
-                metrics[f"safety/{part}_rmse_mm"] = math.sqrt(_mean(terms[f"{part}_mse"]))
+            if self.pose_states is not None and sums.get(f"{part}_mse", [0, 0])[1]:
+                total, count = sums[f"{part}_mse"]
+                metrics[f"safety/{part}_rmse_mm"] = math.sqrt(total / count)
         if "filter_intervened" in data.keys():
             metrics["safety/intervention_rate"] = float(data["filter_intervened"].float().mean())
         else:  # the filter is off in the rollouts: how often it would have acted
-            metrics["safety/intervention_rate"] = _mean(terms.get("would_intervene", []))
+            total, count = sums.get("would_intervene", [0.0, 0.0])
+            metrics["safety/intervention_rate"] = total / count if count else float("nan")
         return metrics
 
     def batch_metrics(self, data: TensorDictBase) -> dict[str, float]:

@@ -19,7 +19,12 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from psp import runs
-from psp.evaluation.evaluator import evaluate_agent, load_agent
+from psp.evaluation.evaluator import (
+    build_human_instances,
+    evaluate_agent,
+    load_agent,
+    make_eval_env,
+)
 from psp.models import make_agent
 from psp.train import prepare_run, resolve_protocol, train, typed
 
@@ -250,8 +255,14 @@ def test_safety_ensemble_on_the_fine_view_with_pose_states(smoke_run, tmp_path):
     assert loaded.agent.ensemble.encoder.grid_shape == (8, 8, 8)
     result = evaluate_agent(loaded, episodes=4, num_envs=4, filter_mode="with")
     assert result.summary and all(row["episodes"] == 4 for row in result.summary)
+    # an evaluation env without the ensemble's grid is refused up front; scripted runs drop the view
+    with pytest.raises(runs.CheckpointError, match="safety ensemble reads 'observation_fine' grids of"):
+        evaluate_agent(loaded, episodes=2, num_envs=2, filter_mode="with", env_overrides={"fine_obs_shape": None})
+    env = make_eval_env(loaded.config.env, build_human_instances(loaded.config.anatomy, "Duke"), 2, None, 0, "cpu",
+                        observation=False)
+    assert "observation_fine" not in env.observation_spec.keys()
     # the fine view must exist, and a shared encoder cannot read another grid
-    with pytest.raises(ValueError, match="not an observation of this env.*env.fine_obs_shape"):
+    with pytest.raises(ValueError, match="not an observation grid of this env.*env.fine_obs_shape"):
         train(prepare_run(_compose("+experiment=smoke", "safety.obs_key=observation_fine"), tmp_path / "x",
                           overrides=["logger.mode=disabled"]), tmp_path / "x")
     cfg = _compose("+experiment=smoke", "safety.share_encoder=true", "safety.obs_key=observation_fine")

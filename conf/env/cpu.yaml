@@ -37,10 +37,12 @@ obs_shape: [32, 32, 16]
 obs_cell: 4.0
 obs_center: [48.0, 0.0, 0.0]
 # optional finer second view (not in the SPEC; null = off): "observation_fine", the same points
-# and drill in a smaller box of smaller cells, for the safety ensemble (safety.obs_key)
+# and drill in a smaller box of smaller cells, for the safety ensemble (safety.obs_key). Measured
+# geometry: fine_obs_shape=[64,16,16] with these 2 mm cells spans 92 mm behind the tip to 36 mm
+# ahead, +-16 mm sideways (docs/simulator.md, "Fine view")
 fine_obs_shape: null
 fine_obs_cell: 2.0
-fine_obs_center: [0.0, 0.0, 0.0]
+fine_obs_center: [-28.0, 0.0, 0.0]
 surface_stride: 2          # every 2nd (x, z) column of U_cor: still ~4 points per 4 mm cell, 4x fewer to bin
 surface_noise_std: 1.0
 surface_noise_uniform: 2.0

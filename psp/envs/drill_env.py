@@ -63,9 +63,9 @@ from torchrl.envs import EnvBase
 from psp.anatomy.instance import Instance
 from psp.sim import InstanceSampler, SimConfig, SimState, Simulator
 from psp.sim.motion import NUM_ACTIONS, REGION_NAMES
+from psp.sim.observation import FINE_OBS_KEY
 
 PRIVILEGED_KEY = "privileged"
-FINE_OBS_KEY = "observation_fine"
 PRIVILEGED_KEYS: tuple[str, ...] = ("tip", "rot", "gs_entry", "gs_exit", "gs_direction")
 #: float[N, 1] per-step values copied from the simulator's outputs (same names)
 FLOAT_INFO_KEYS: tuple[str, ...] = (

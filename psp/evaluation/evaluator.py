@@ -68,6 +68,8 @@ class LoadedAgent:
         agent: ``psp.models.Agent`` with the checkpoint's weights (eval mode).
         grid_shape: (X, Y, Z) observation cells the networks expect.
         frames: env frames the checkpoint was trained for.
+        safety_grid_shape: cells of the grid the safety ensemble reads (``safety.obs_key``);
+            None = ``grid_shape``.
     """
 
     source: str
@@ -78,6 +80,7 @@ class LoadedAgent:
     agent: Any
     grid_shape: tuple[int, int, int]
     frames: int
+    safety_grid_shape: tuple[int, int, int] | None = None
 
 
 @dataclass
@@ -158,8 +161,7 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
     if over:
         cfg = OmegaConf.merge(cfg, {"safety": over})
     grid_shape = tuple(int(s) for s in state["grid_shape"])
-    # the ensemble's own grid (safety.obs_key's); checkpoints before the fine view had only one
-    safety_shape = tuple(int(s) for s in state.get("safety_grid_shape", grid_shape))
+    safety_shape = tuple(runs.safety_grid_shape(state))  # the grid of safety.obs_key
     agent = make_agent(grid_shape, cfg.model, cfg.safety, margin_by_region=forward_steps(cfg),
                        safety_grid_shape=safety_shape)
     runs.load_module_state(agent.modules(), state["modules"], str(path))
@@ -168,7 +170,7 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
     run_dir = path.parent.parent if path.parent.name == "checkpoints" else None
     source = run_dir.name if run_dir is not None else str(path)
     return LoadedAgent(source=source, checkpoint=path, run_dir=run_dir, config=cfg, protocol=resolve_protocol(cfg),
-                       agent=agent, grid_shape=grid_shape, frames=int(state["frames"]))
+                       agent=agent, grid_shape=grid_shape, frames=int(state["frames"]), safety_grid_shape=safety_shape)
 
 
 def check_leakage(loaded: LoadedAgent, humans: Sequence[str]) -> list[str]:
@@ -209,6 +211,8 @@ def make_eval_env(env_cfg: Any, instances: list, episodes: int, num_envs: int | 
     over: dict[str, Any] = {"privileged": True}
     if observation is not None:
         over["observation"] = bool(observation)
+        if not observation:
+            over["fine_obs_shape"] = None  # the fine view is a second observation
     return make_env(env_cfg, instances, num_envs=batch, seed=seed, device=device, augment=False, **over)
 
 
@@ -272,6 +276,15 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
                 f"checkpoint {loaded.checkpoint} expects observation grids of {list(loaded.grid_shape)} cells, "
                 f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
                 "(drop env.obs_shape / env.obs_cell overrides)"
+            )
+        key = str(cfg.safety.obs_key)
+        want = loaded.safety_grid_shape or loaded.grid_shape
+        got = tuple(int(s) for s in env.observation_spec[key].shape[-3:]) if key in env.observation_spec.keys() else None
+        if got != tuple(want):
+            raise runs.CheckpointError(
+                f"checkpoint {loaded.checkpoint}'s safety ensemble reads {key!r} grids of {list(want)} cells, the "
+                f"evaluation env gives {list(got) if got else 'none'}: evaluate with the run's own env config "
+                "(drop env.fine_obs_* overrides)"
             )
         grader = DrillGrader(instances, drill_length=env.config.drill_length, tolerance_mm=grade_tolerance_mm)
         ideal = ideal_by_human(instances)

@@ -52,10 +52,14 @@ class GSPoseStates:
         tilt_rad: largest angle between the axis and the GS direction (rad).
         depth_mm: (low, high) range of the tip's position along the axis from the entry (mm).
         seed: seed of the pose generator (the env's own generator draws the surface noise).
+        obs_key: the observation the ensemble reads ("observation" or "observation_fine"); only
+            that grid is returned.
     """
 
     def __init__(self, env, offset_mm: float = 4.0, tilt_rad: float = 0.15,
-                 depth_mm: Sequence[float] = (-20.0, 60.0), seed: int = 0):
+                 depth_mm: Sequence[float] = (-20.0, 60.0), seed: int = 0, obs_key: str = "observation"):
+        if len(depth_mm) != 2:
+            raise ValueError(f"safety.pose_states.depth_mm must be [low, high] (mm), got {list(depth_mm)}")
         lo, hi = (float(v) for v in depth_mm)
         if not (offset_mm >= 0 and tilt_rad >= 0 and lo <= hi):
             raise ValueError(f"safety.pose_states needs offset_mm >= 0, tilt_rad >= 0 and depth_mm [low, high] with "
@@ -65,13 +69,17 @@ class GSPoseStates:
         dev = env.device
         gs = [inst.gs for inst in env.instances]
         self.entry = torch.tensor(np.stack([g.entry for g in gs]), dtype=torch.float32, device=dev)  # [I, 3]
-        d = torch.tensor(np.stack([np.asarray(g.exit) - np.asarray(g.entry) for g in gs]), dtype=torch.float32,
-                         device=dev)
-        self.direction = d / d.norm(dim=-1, keepdim=True)  # [I, 3]
-        self.generator = torch.Generator(device=dev).manual_seed(int(seed))
-        self.obs_keys = tuple(k for k in ("observation", "observation_fine") if k in env.observation_spec.keys())
-        if not self.obs_keys:
-            raise ValueError("GSPoseStates needs an env with the observation on")
+        self.direction = torch.tensor(np.stack([g.direction for g in gs]), dtype=torch.float32, device=dev)  # [I, 3]
+        self.generator = torch.Generator(device=dev)
+        self.set_seed(seed)
+        if obs_key not in env.observation_spec.keys():
+            raise ValueError(f"GSPoseStates needs an env with the observation {obs_key!r} on")
+        self.obs_key = obs_key
+
+    def set_seed(self, seed: int) -> None:
+        """Re-seed the pose generator and the env's (surface noise): a resumed run draws new states."""
+        self.generator.manual_seed(int(seed))
+        self.env.set_seed(int(seed) + 1)
 
     @property
     def num_states(self) -> int:
@@ -100,9 +108,9 @@ class GSPoseStates:
 
     @torch.no_grad()
     def sample(self) -> TensorDict:
-        """TensorDict [M]: the observation key(s) uint8, "safe_distance", "penetration_mm" float[M, 1],
+        """TensorDict [M]: ``obs_key`` uint8[M, X, Y, Z], "safe_distance", "penetration_mm" float[M, 1],
         "tip_region" int64[M, 1] of M freshly drawn poses."""
         inst, tip, rot = self.poses()
         scale = torch.ones(self.num_states, 3, device=self.env.device)
         td = self.env.reset(tip=tip, rot=rot, instance=inst, scale=scale)
-        return td.select(*self.obs_keys, *STATE_KEYS)
+        return td.select(self.obs_key, *STATE_KEYS)

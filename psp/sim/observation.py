@@ -26,6 +26,7 @@ from psp.anatomy.grid import LabelGrid
 from psp.anatomy.labels import CANCELLOUS, CORTICAL
 
 DRILL, SURFACE = 1, 2
+FINE_OBS_KEY = "observation_fine"  # the output / env key of the fine view (SimConfig.fine_obs_*)
 FAR = 1.0e6  # padding points sit here, outside every box
 
 

@@ -47,7 +47,7 @@ from psp.sim.motion import (
     draw_unit_noise,
     motion_delta,
 )
-from psp.sim.observation import FAR, DrillCells, dorsal_surface, rasterize
+from psp.sim.observation import FAR, FINE_OBS_KEY, DrillCells, dorsal_surface, rasterize
 from psp.sim.sampler import InstanceSampler
 from psp.sim.state import SimState, where_state
 
@@ -656,7 +656,7 @@ class Simulator:
         if self.cells is not None:
             out["observation"] = self.observe(st)
         if self.fine_cells is not None:
-            out["observation_fine"] = self.observe(st, fine=True)
+            out[FINE_OBS_KEY] = self.observe(st, fine=True)
         return out
 
     def observe(self, state: SimState, fine: bool = False) -> torch.Tensor:

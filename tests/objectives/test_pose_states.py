@@ -64,5 +64,13 @@ def test_bad_ranges_and_no_observation(instances):
         GSPoseStates(env, depth_mm=(10.0, -10.0))
     with pytest.raises(ValueError, match="offset_mm >= 0"):
         GSPoseStates(env, offset_mm=-1.0)
-    with pytest.raises(ValueError, match="observation on"):
+    with pytest.raises(ValueError, match=r"depth_mm must be \[low, high\]"):
+        GSPoseStates(env, depth_mm=(10.0,))
+    with pytest.raises(ValueError, match="needs an env with the observation 'observation' on"):
         GSPoseStates(DrillEnv(instances, num_envs=2, seed=0, observation=False, horizon=6))
+
+
+def test_only_the_ensembles_grid_is_returned(instances):
+    env = DrillEnv(instances, num_envs=2, seed=0, fine_obs_shape=(8, 4, 4), **FAST)
+    td = GSPoseStates(env, obs_key="observation_fine").sample()
+    assert set(td.keys()) == {"observation_fine", *STATE_KEYS} and td["observation_fine"].shape == (2, 8, 4, 4)
