@@ -389,8 +389,8 @@ class Trainer:
                 "episodes start together, so each batch sees only part of an episode's phases; "
                 "frames_per_batch = num_envs x horizon avoids that", a.frames_per_batch,
                 a.frames_per_batch // n_env, int(horizon))
-        self.grid_shape = tuple(int(s) for s in self.env.observation_spec["observation"].shape[-3:])
-        self.safety_grid_shape = self._safety_grid_shape(str(cfg.safety.obs_key))
+        self.grid_shape = self._grid_shape(OBS_KEY)
+        self.safety_grid_shape = self._grid_shape(str(cfg.safety.obs_key))
         self.agent: Agent = make_agent(self.grid_shape, cfg.model, cfg.safety,
                                        margin_by_region=forward_steps(cfg),
                                        safety_grid_shape=self.safety_grid_shape)
@@ -457,8 +457,8 @@ class Trainer:
         extra.set(POSE_KEY, torch.ones(m, dtype=torch.bool, device=self.device))
         return torch.cat([base, extra])
 
-    def _safety_grid_shape(self, key: str) -> tuple[int, ...]:
-        """Cells of the grid the safety ensemble reads (``safety.obs_key``), from the env's spec."""
+    def _grid_shape(self, key: str) -> tuple[int, ...]:
+        """Cells of an observation grid (the actor's, or ``safety.obs_key``'s), from the env's spec."""
         spec = self.env.observation_spec
         grids = [k for k in (OBS_KEY, FINE_OBS_KEY) if k in spec.keys()]
         if key not in grids:
@@ -624,9 +624,7 @@ class Trainer:
                 for k in ("loss_safety", "mse_mm2", "std_mm"):
                     record(k, out[k])
                 with torch.no_grad():
-                    rule = (out["mean_mm"] - filt.lmbda * out["std_per_sample_mm"]) < filt.threshold(sub)
-                    if filt.side_guard:
-                        rule = rule | filt.guarded(sub, sub.get("action"))
+                    rule = filt.intervenes(sub, out["mean_mm"], out["std_per_sample_mm"], sub.get("action"))
                     if POSE_KEY in sub.keys():  # the rate is of the policy's own steps
                         pose = sub.get(POSE_KEY)
                         err2 = (out["mean_mm"] - sub.get("safe_distance").reshape(-1)).pow(2)

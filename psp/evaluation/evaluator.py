@@ -68,8 +68,8 @@ class LoadedAgent:
         agent: ``psp.models.Agent`` with the checkpoint's weights (eval mode).
         grid_shape: (X, Y, Z) observation cells the networks expect.
         frames: env frames the checkpoint was trained for.
-        safety_grid_shape: cells of the grid the safety ensemble reads (``safety.obs_key``);
-            None = ``grid_shape``.
+        safety_grid_shape: cells of the grid the safety ensemble reads (``safety.obs_key``;
+            ``grid_shape`` for checkpoints from before the fine view).
     """
 
     source: str
@@ -80,7 +80,7 @@ class LoadedAgent:
     agent: Any
     grid_shape: tuple[int, int, int]
     frames: int
-    safety_grid_shape: tuple[int, int, int] | None = None
+    safety_grid_shape: tuple[int, int, int]
 
 
 @dataclass
@@ -278,7 +278,7 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
                 "(drop env.obs_shape / env.obs_cell overrides)"
             )
         key = str(cfg.safety.obs_key)
-        want = loaded.safety_grid_shape or loaded.grid_shape
+        want = loaded.safety_grid_shape
         got = tuple(int(s) for s in env.observation_spec[key].shape[-3:]) if key in env.observation_spec.keys() else None
         if got != tuple(want):
             raise runs.CheckpointError(

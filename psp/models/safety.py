@@ -210,13 +210,19 @@ class SafetyFilter(TensorDictModuleBase):
         tip_out = self._per_sample(td, self.region_key).long() < REGION_CORTICAL  # air or soft tissue
         return side & tip_out & (self._per_sample(td, self.penetration_key) > 0)
 
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        action = td.get("action")
-        mean = td.get("safety_mean").squeeze(-1)
-        std = td.get("safety_std").squeeze(-1)
+    def intervenes(self, td: TensorDictBase, mean: torch.Tensor, std: torch.Tensor,
+                   action: torch.Tensor) -> torch.Tensor:
+        """bool[*B]: where the filter replaces ``action`` given the heads' mean and std float[*B] mm
+        (m - lmbda * s < margin, or the side guard's rule); the training loop's would-intervene
+        rate uses it too."""
         intervene = (mean - self.lmbda * std) < self.threshold(td)
         if self.side_guard:
             intervene = intervene | self.guarded(td, action)
+        return intervene
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        action = td.get("action")
+        intervene = self.intervenes(td, td.get("safety_mean").squeeze(-1), td.get("safety_std").squeeze(-1), action)
         filtered = torch.where(intervene, torch.full_like(action, self.backward_action), action)
         td.set("action_unfiltered", action)
         td.set("action", filtered)

@@ -36,12 +36,6 @@ from psp.sim.frames import frame_from_direction
 STATE_KEYS: tuple[str, ...] = ("safe_distance", "tip_region", "penetration_mm")
 
 
-def _perpendicular_basis(g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two unit vectors float[..., 3] perpendicular to the unit g and to each other."""
-    frame = frame_from_direction(g)
-    return frame[..., 1], frame[..., 2]
-
-
 class GSPoseStates:
     """Observations and l_safe of poses drawn around the GS lines (module docstring).
 
@@ -94,7 +88,8 @@ class GSPoseStates:
 
         inst = torch.randint(0, self.entry.shape[0], (m,), generator=g, device=dev)
         e, gdir = self.entry[inst], self.direction[inst]
-        a, b = _perpendicular_basis(gdir)
+        frame = frame_from_direction(gdir)
+        a, b = frame[..., 1], frame[..., 2]  # unit, perpendicular to g and to each other
         # offset o: uniform in the disc (radius r sqrt(U)), perpendicular to g
         r, phi = self.offset_mm * uniform(m, 1).sqrt(), 2.0 * torch.pi * uniform(m, 1)
         o = r * (torch.cos(phi) * a + torch.sin(phi) * b)

@@ -34,6 +34,19 @@ def _table(rows: Sequence[Sequence[float]]) -> list[list[float]]:
     return [list(r) for r in rows]
 
 
+def _box_problems(prefix: str, shape, cell: float, center, optional: bool = False) -> list[str]:
+    """What is wrong with an observation box (``obs_*`` or ``fine_obs_*``); ``optional``: the
+    shape may be None (the view is off)."""
+    out = []
+    if not (optional and shape is None) and (shape is None or len(shape) != 3 or min(shape) < 1):
+        out.append(f"{prefix}shape must be 3 positive cell counts{' or null (off)' if optional else ''}, got {shape}")
+    if not cell > 0:
+        out.append(f"{prefix}cell must be > 0 mm, got {cell}")
+    if len(center) != 3:
+        out.append(f"{prefix}center must be 3 mm values (B frame), got {center}")
+    return out
+
+
 @dataclass
 class SimConfig:
     """All simulator settings (mm, rad, steps). See docs/simulator.md for each choice."""
@@ -130,18 +143,9 @@ class SimConfig:
                 problems.append(f"{name} must be 4 rows (air, soft, cortical, cancellous) x 5 columns (x, y, z, beta, gamma)")
             elif any(v < 0 or not math.isfinite(v) for r in t for v in r):
                 problems.append(f"{name} values must be finite and >= 0")
-        if len(self.obs_shape) != 3 or min(self.obs_shape) < 1:
-            problems.append(f"obs_shape must be 3 positive cell counts, got {self.obs_shape}")
-        if not self.obs_cell > 0:
-            problems.append(f"obs_cell must be > 0 mm, got {self.obs_cell}")
-        if len(self.obs_center) != 3:
-            problems.append(f"obs_center must be 3 mm values (B frame), got {self.obs_center}")
-        if self.fine_obs_shape is not None and (len(self.fine_obs_shape) != 3 or min(self.fine_obs_shape) < 1):
-            problems.append(f"fine_obs_shape must be 3 positive cell counts or null (off), got {self.fine_obs_shape}")
-        if not self.fine_obs_cell > 0:
-            problems.append(f"fine_obs_cell must be > 0 mm, got {self.fine_obs_cell}")
-        if len(self.fine_obs_center) != 3:
-            problems.append(f"fine_obs_center must be 3 mm values (B frame), got {self.fine_obs_center}")
+        problems += _box_problems("obs_", self.obs_shape, self.obs_cell, self.obs_center)
+        problems += _box_problems("fine_obs_", self.fine_obs_shape, self.fine_obs_cell, self.fine_obs_center,
+                                  optional=True)
         if self.fine_obs_shape is not None and not self.observation:
             problems.append("fine_obs_shape needs observation=true (the fine view is a second observation)")
         if self.surface_stride < 1:

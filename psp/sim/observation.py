@@ -85,22 +85,30 @@ class DrillCells:
         return occ.to(torch.uint8) * DRILL
 
 
+def drill_frame(points: torch.Tensor, tip: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """float[N, M, 3] q = R^T (p - tip): the points (float[N, M, 3] world mm) in B of each drill
+    (tip float[N, 3], rot float[N, 3, 3] columns e_x, e_y, e_z)."""
+    return torch.bmm(points - tip[:, None, :], rot)  # row vector (p - tip) times R
+
+
 def rasterize(points: torch.Tensor, tip: torch.Tensor, rot: torch.Tensor, radius: torch.Tensor,
-              cells: DrillCells) -> torch.Tensor:
+              cells: DrillCells, q: torch.Tensor | None = None) -> torch.Tensor:
     """The observation grid.
 
     Args:
         points: float[N, M, 3] noisy surface points, world mm.
         tip: float[N, 3].  rot: float[N, 3, 3] columns (e_x, e_y, e_z).  radius: float[N] d/2.
         cells: the box (see ``DrillCells``).
+        q: the points already in B (``drill_frame``), so that two views of one state share the
+            transform; None computes it.
     Returns:
         uint8[N, X, Y, Z] with SURFACE (2), DRILL (1), 0.
     """
     n = tip.shape[0]
     X, Y, Z = cells.shape
     obs = cells.grid(radius).reshape(n, X * Y * Z)
-    # q = R^T (p - tip): row vector (p - tip) times R
-    q = torch.bmm(points - tip[:, None, :], rot)  # [N, M, 3]
+    if q is None:
+        q = drill_frame(points, tip, rot)  # [N, M, 3]
     f = torch.floor((q - cells.lower) / cells.cell)
     dims = torch.tensor([X, Y, Z], dtype=f.dtype, device=f.device)
     inside = ((f >= 0) & (f < dims)).all(dim=-1)

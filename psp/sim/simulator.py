@@ -47,7 +47,14 @@ from psp.sim.motion import (
     draw_unit_noise,
     motion_delta,
 )
-from psp.sim.observation import FAR, FINE_OBS_KEY, DrillCells, dorsal_surface, rasterize
+from psp.sim.observation import (
+    FAR,
+    FINE_OBS_KEY,
+    DrillCells,
+    dorsal_surface,
+    drill_frame,
+    rasterize,
+)
 from psp.sim.sampler import InstanceSampler
 from psp.sim.state import SimState, where_state
 
@@ -654,20 +661,23 @@ class Simulator:
             "truncated": st.step >= self.config.horizon, "step": st.step,
         }
         if self.cells is not None:
-            out["observation"] = self.observe(st)
-        if self.fine_cells is not None:
-            out[FINE_OBS_KEY] = self.observe(st, fine=True)
+            # one transform of the points into B for both views
+            q = drill_frame(st.surface, st.tip, st.rot) if self.fine_cells is not None else None
+            out["observation"] = self.observe(st, q=q)
+            if self.fine_cells is not None:
+                out[FINE_OBS_KEY] = self.observe(st, fine=True, q=q)
         return out
 
-    def observe(self, state: SimState, fine: bool = False) -> torch.Tensor:
+    def observe(self, state: SimState, fine: bool = False, q: torch.Tensor | None = None) -> torch.Tensor:
         """uint8[N, X, Y, Z] observation of the current poses (SPEC 7); ``fine``: the fine view's
-        uint8[N, *fine_obs_shape] of the same points and drill (``SimConfig.fine_obs_shape``)."""
+        uint8[N, *fine_obs_shape] of the same points and drill (``SimConfig.fine_obs_shape``).
+        ``q``: the state's points already in B (``drill_frame``), shared between the views."""
         cells = self.fine_cells if fine else self.cells
         if cells is None:
             what = "the fine view is off (SimConfig.fine_obs_shape = None)" if fine else \
                 "the observation is switched off (SimConfig.observation = False)"
             raise RuntimeError(what)
-        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells)
+        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells, q=q)
 
 
 __all__ = ["Simulator", "SimConfig", "InstanceSampler", "SimState", "OUTPUT_KEYS"]
