@@ -5,6 +5,8 @@
 - ``tables``: per-episode rows, summaries, Table 2 / details / trade-off markdown, CSV I/O.
 - ``evaluator``: load a checkpoint, evaluate it without / with the filter and over lambdas,
   scripted references, write the results folder.
+- ``near_wall``: the filter's verdicts on states drawn around the GS lines, independent of any
+  policy (misses at the walls, false alarms).
 - ``gather``: combine run folders and evaluations under a folder into one Table 2.
 - ``figures``: trajectories (Fig. 3), learning curves (Fig. 4a, b), safe-distance map (Fig. 4c),
   trade-off plot, PLY export.

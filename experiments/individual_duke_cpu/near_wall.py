@@ -1,0 +1,39 @@
+"""How often does a checkpoint's filter let a forward step into a wall pass? The same states,
+drawn around the GS lines independently of any policy, for every checkpoint
+(``psp.evaluation.near_wall``: what is drawn and how each rate is defined).
+
+    python experiments/individual_duke_cpu/near_wall.py runs/A/checkpoints/last.pt runs/B/... \
+        [--states 6000] [--seed 7] [--offset 3] [--tilt 0.1] [--depth 0 20] [--lmbdas 1 4 16] \
+        [--margin-mode forward_step --margin 0.5]
+"""
+import argparse
+
+import torch
+
+from psp.evaluation import load_agent
+from psp.evaluation.near_wall import draw_near_wall_states, markdown_table, score_filter
+
+ap = argparse.ArgumentParser()
+ap.add_argument("checkpoints", nargs="+")
+ap.add_argument("--states", type=int, default=6000)
+ap.add_argument("--batch", type=int, default=1000)
+ap.add_argument("--seed", type=int, default=7)
+ap.add_argument("--offset", type=float, default=3.0, help="mm, radius of the line offsets at the entry")
+ap.add_argument("--tilt", type=float, default=0.1, help="rad, largest tilt from the GS direction")
+ap.add_argument("--depth", type=float, nargs=2, default=(0.0, 20.0), help="mm along the axis from the entry")
+ap.add_argument("--human", default=None, help="default: the checkpoint's first evaluation human")
+ap.add_argument("--lmbdas", type=float, nargs="+", default=None, help="filter lambdas, one row each (default: the checkpoint's)")
+ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_step"], help="default: the checkpoint's")
+ap.add_argument("--margin", type=float, default=None, help="mm (forward_step mode: the buffer); default: the checkpoint's")
+args = ap.parse_args()
+torch.set_num_threads(1)
+
+print(f"{args.states} states, offset <= {args.offset} mm, tilt <= {args.tilt} rad, depth {list(args.depth)} mm, "
+      f"seed {args.seed}; only states with the tip in bone count\n")
+rows = []
+for ckpt in args.checkpoints:
+    loaded = load_agent(ckpt, safety={"margin_mode": args.margin_mode, "margin": args.margin})
+    states = draw_near_wall_states(loaded, args.states, args.batch, args.seed, args.offset, args.tilt, args.depth,
+                                   args.human)
+    rows += [{"checkpoint": loaded.source, **r} for r in score_filter(states, loaded.agent.filter, args.lmbdas)]
+print(markdown_table(rows))
