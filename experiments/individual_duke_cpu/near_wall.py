@@ -21,19 +21,21 @@ ap.add_argument("--seed", type=int, default=7)
 ap.add_argument("--offset", type=float, default=3.0, help="mm, radius of the line offsets at the entry")
 ap.add_argument("--tilt", type=float, default=0.1, help="rad, largest tilt from the GS direction")
 ap.add_argument("--depth", type=float, nargs=2, default=(0.0, 20.0), help="mm along the axis from the entry")
-ap.add_argument("--human", default=None, help="default: the checkpoint's first evaluation human")
+ap.add_argument("--human", default=None, help="default: the first checkpoint's first evaluation human, for all")
 ap.add_argument("--lmbdas", type=float, nargs="+", default=None, help="filter lambdas, one row each (default: the checkpoint's)")
 ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_step"], help="default: the checkpoint's")
 ap.add_argument("--margin", type=float, default=None, help="mm (forward_step mode: the buffer); default: the checkpoint's")
 args = ap.parse_args()
 torch.set_num_threads(1)
 
-print(f"{args.states} states, offset <= {args.offset} mm, tilt <= {args.tilt} rad, depth {list(args.depth)} mm, "
-      f"seed {args.seed}; only states with the tip in bone count\n")
+human = args.human
 rows = []
 for ckpt in args.checkpoints:
     loaded = load_agent(ckpt, safety={"margin_mode": args.margin_mode, "margin": args.margin})
+    human = human or list(loaded.protocol.eval_humans)[0]  # one human for all: the same states
     states = draw_near_wall_states(loaded, args.states, args.batch, args.seed, args.offset, args.tilt, args.depth,
-                                   args.human)
+                                   human)
     rows += [{"checkpoint": loaded.source, **r} for r in score_filter(states, loaded.agent.filter, args.lmbdas)]
+print(f"{human}: {args.states} poses drawn (batches of {args.batch}), offset <= {args.offset} mm, tilt <= {args.tilt} "
+      f"rad, depth {list(args.depth)} mm, seed {args.seed}; only those with the tip in bone count\n")
 print(markdown_table(rows))

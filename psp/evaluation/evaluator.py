@@ -216,6 +216,27 @@ def make_eval_env(env_cfg: Any, instances: list, episodes: int, num_envs: int | 
     return make_env(env_cfg, instances, num_envs=batch, seed=seed, device=device, augment=False, **over)
 
 
+def check_env_grids(loaded: LoadedAgent, env) -> None:
+    """Raise ``CheckpointError`` unless ``env`` gives the grids the checkpoint's networks read: the
+    actor's "observation" and the safety ensemble's ``safety.obs_key``."""
+    shape = tuple(int(s) for s in env.observation_spec["observation"].shape[-3:])
+    if shape != loaded.grid_shape:
+        raise runs.CheckpointError(
+            f"checkpoint {loaded.checkpoint} expects observation grids of {list(loaded.grid_shape)} cells, "
+            f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
+            "(drop env.obs_shape / env.obs_cell overrides)"
+        )
+    key = str(loaded.config.safety.obs_key)
+    want = loaded.safety_grid_shape
+    got = tuple(int(s) for s in env.observation_spec[key].shape[-3:]) if key in env.observation_spec.keys() else None
+    if got != tuple(want):
+        raise runs.CheckpointError(
+            f"checkpoint {loaded.checkpoint}'s safety ensemble reads {key!r} grids of {list(want)} cells, the "
+            f"evaluation env gives {list(got) if got else 'none'}: evaluate with the run's own env config "
+            "(drop env.fine_obs_* overrides)"
+        )
+
+
 def _labels(source: str, protocol: str, policy: str, role: str, filt: bool, lmbda: float, margin: str,
             seed: int) -> dict:
     return {"source": source, "protocol": protocol, "policy": policy, "role": role, "filter": int(filt),
@@ -270,22 +291,7 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
     for human in humans:
         instances = build_human_instances(cfg.anatomy, human)
         env = make_eval_env(env_cfg, instances, episodes, num_envs, seed, device, observation=True)
-        shape = tuple(int(s) for s in env.observation_spec["observation"].shape[-3:])
-        if shape != loaded.grid_shape:
-            raise runs.CheckpointError(
-                f"checkpoint {loaded.checkpoint} expects observation grids of {list(loaded.grid_shape)} cells, "
-                f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
-                "(drop env.obs_shape / env.obs_cell overrides)"
-            )
-        key = str(cfg.safety.obs_key)
-        want = loaded.safety_grid_shape
-        got = tuple(int(s) for s in env.observation_spec[key].shape[-3:]) if key in env.observation_spec.keys() else None
-        if got != tuple(want):
-            raise runs.CheckpointError(
-                f"checkpoint {loaded.checkpoint}'s safety ensemble reads {key!r} grids of {list(want)} cells, the "
-                f"evaluation env gives {list(got) if got else 'none'}: evaluate with the run's own env config "
-                "(drop env.fine_obs_* overrides)"
-            )
+        check_env_grids(loaded, env)
         grader = DrillGrader(instances, drill_length=env.config.drill_length, tolerance_mm=grade_tolerance_mm)
         ideal = ideal_by_human(instances)
         if filter_mode in ("both", "without"):

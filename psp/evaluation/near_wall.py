@@ -7,19 +7,27 @@ line offset, axis tilt and tip depth from the GS cancellous entry), the same sta
 checkpoint, and the filter's verdict on the action "forward" is scored against the true l_safe.
 
 For each drawn state with the tip in bone (cortical or cancellous), with step = the forward step
-of the tip's region (SPEC 4, ``SimConfig.motion_scale``) and l = the true l_safe (mm):
+of the tip's region (SPEC 4, ``psp.train.forward_steps``), t = the filter's threshold there
+(``SafetyFilter.threshold``: the step plus the buffer in forward-step mode, else the constant
+margin) and l = the true l_safe (mm):
 
-    edge    0 < l < step           still safe, but a forward step would end unsafe: the filter
-                                   must intervene (where an episode's first unsafe step starts)
-    unsafe  l = 0                  already unsafe (the line crosses no-go): it should back out
-    clear   l > step + buffer + 2  a forward step is safe by 2 mm more than the filter asks
-                                   (buffer = the filter's ``margin`` in forward-step mode, else 0)
+    edge    0 < l <= step          still safe, but a noiseless forward step ends unsafe (l_safe
+                                   is the smallest unsafe translation, exact along the axis with
+                                   the slice lattice): the filter must intervene here, where an
+                                   episode's first unsafe forward step starts
+    unsafe  l = 0                  the drill is already unsafe now: the filter should back out
+    clear   l > max(step, t) + 2   a forward step is safe by 2 mm more than the filter asks
 
-``score_filter`` reports the miss rate on edge states (and the confident misses, where
-m - lambda s exceeds l by more than 5 mm), the miss rate on unsafe states, the false-alarm
-rate on clear states (what the filter costs in penetration) and the ensemble's RMSE.
-Edge states are rare (about 2 % of states 0-20 mm past the entry with lines up to 3 mm and
-0.1 rad off the GS), so use several thousand states. Command line:
+``score_filter`` reports the miss rate on edge states (and the confident misses, passed with
+m - lambda s above l + 5 mm), the miss rate on unsafe states, the false-alarm rate on clear
+states (what the filter costs in penetration) and the ensemble's RMSE.
+
+The states are the same for every checkpoint with the same seed, batch, human, anatomy and env
+config (l_safe depends on the last two). Edge states are rare (131 of about 5,900 kept states
+with the defaults on Duke), so use several thousand states; two checkpoints are scored on the
+same states, so their difference is a paired one. For an ensemble trained with
+``safety.pose_states`` over these ranges the states are in its training distribution (not its
+training samples); for any other they are not. Command line:
 ``experiments/individual_duke_cpu/near_wall.py``; results: that folder's RESULTS.md.
 """
 
@@ -31,7 +39,15 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
+from psp.evaluation.evaluator import (
+    LoadedAgent,
+    build_human_instances,
+    check_env_grids,
+    make_eval_env,
+)
+from psp.evaluation.tables import _fmt, _table
 from psp.models.safety import SafetyFilter
+from psp.objectives.pose_states import GSPoseStates
 from psp.sim.motion import FORWARD, REGION_CORTICAL
 
 #: a confident miss: the filter's lower bound m - lambda s exceeds the true l_safe by this much (mm)
@@ -45,6 +61,7 @@ class NearWallStates:
     """Drawn states with the tip in bone, and the ensemble's prediction on them.
 
     Attributes:
+        drawn: poses drawn (N of them had the tip in bone).
         safe_distance: float[N] true l_safe (mm).
         mean, std: float[N] the ensemble's m and s (mm).
         step: float[N] forward step of the tip's region (mm).
@@ -52,6 +69,7 @@ class NearWallStates:
             "penetration_mm").
     """
 
+    drawn: int
     safe_distance: torch.Tensor
     mean: torch.Tensor
     std: torch.Tensor
@@ -59,44 +77,47 @@ class NearWallStates:
     td: TensorDictBase
 
 
-def draw_near_wall_states(loaded, num_states: int = 8000, batch: int = 1000, seed: int = 7,
+def draw_near_wall_states(loaded: LoadedAgent, num_states: int = 6000, batch: int = 1000, seed: int = 7,
                           offset_mm: float = 3.0, tilt_rad: float = 0.1,
                           depth_mm: Sequence[float] = (0.0, 20.0), human: str | None = None) -> NearWallStates:
     """Draw ``num_states`` poses around ``human``'s GS lines (batches of ``batch`` drills) and run
     the checkpoint's ensemble on them; states with the tip out of bone are dropped.
 
     Args:
-        loaded: ``psp.evaluation.LoadedAgent``.
-        num_states: poses drawn (rounded up to whole batches).
+        loaded: the checkpoint (``load_agent``).
+        num_states: poses drawn: ceil(num_states / batch) batches, the last one trimmed.
+        batch: drills reset at once (at most num_states).
         seed: pose seed (the surface noise follows from it too): the same seed gives the same
             states for every checkpoint with the same env config.
         offset_mm, tilt_rad, depth_mm: the pose ranges (``GSPoseStates``).
         human: the anatomy (default: the checkpoint's first evaluation human).
     """
-    from psp.evaluation.evaluator import build_human_instances, make_eval_env
-    from psp.objectives.pose_states import GSPoseStates
+    from psp.train import forward_steps
 
     if num_states < 1 or batch < 1:
         raise ValueError(f"num_states and batch must be >= 1, got {num_states} and {batch}")
+    batch = min(int(batch), int(num_states))
     cfg, agent = loaded.config, loaded.agent
     human = human or list(loaded.protocol.eval_humans)[0]
     device = next(agent.ensemble.parameters()).device
     env = make_eval_env(cfg.env, build_human_instances(cfg.anatomy, human), batch, batch, 0, device,
                         observation=True)
+    check_env_grids(loaded, env)
     sampler = GSPoseStates(env, offset_mm=offset_mm, tilt_rad=tilt_rad, depth_mm=list(depth_mm), seed=seed,
                            obs_key=str(cfg.safety.obs_key))
-    steps = torch.tensor(env.config.motion_scale, dtype=torch.float32, device=device)[:, 0]  # mm per region
-    parts = []
+    steps = torch.tensor(forward_steps(cfg), dtype=torch.float32, device=device)  # mm per tip region
+    parts, left = [], int(num_states)
     with torch.no_grad():
-        for _ in range(-(-int(num_states) // int(batch))):
-            td = sampler.sample()
+        while left > 0:
+            td = sampler.sample()[:left]
+            left -= td.shape[0]
             td = td[td["tip_region"].reshape(-1) >= REGION_CORTICAL]
             _, m, s = agent.ensemble(td[sampler.obs_key])
             parts.append((td.exclude(sampler.obs_key), m.reshape(-1), s.reshape(-1)))
     td = torch.cat([p[0] for p in parts])
-    return NearWallStates(safe_distance=td["safe_distance"].reshape(-1), mean=torch.cat([p[1] for p in parts]),
-                          std=torch.cat([p[2] for p in parts]), step=steps[td["tip_region"].reshape(-1).long()],
-                          td=td)
+    return NearWallStates(drawn=int(num_states), safe_distance=td["safe_distance"].reshape(-1),
+                          mean=torch.cat([p[1] for p in parts]), std=torch.cat([p[2] for p in parts]),
+                          step=steps[td["tip_region"].reshape(-1).long()], td=td)
 
 
 def _pct(mask: torch.Tensor, of: torch.Tensor) -> float:
@@ -109,10 +130,9 @@ def score_filter(states: NearWallStates, filt: SafetyFilter, lmbdas: Sequence[fl
     """One row per lambda (default: the filter's own): the module docstring's rates for the action
     "forward", decided by ``filt.intervenes`` (the filter's own rule). ``filt.lmbda`` is restored."""
     l, m, s = states.safe_distance, states.mean, states.std
-    buffer = filt.margin if filt.margin_by_region is not None else 0.0
-    edge = (l > 0) & (l < states.step)
+    edge = (l > 0) & (l <= states.step)
     unsafe = l <= 0
-    clear = l > states.step + buffer + CLEAR_SLACK_MM
+    clear = l > torch.maximum(states.step, torch.as_tensor(filt.threshold(states.td)).to(l)) + CLEAR_SLACK_MM
     err = m - l
     near = l < 10.0
     forward = torch.full_like(l, FORWARD, dtype=torch.int64)
@@ -122,9 +142,9 @@ def score_filter(states: NearWallStates, filt: SafetyFilter, lmbdas: Sequence[fl
             filt.lmbda = float(lmbda)
             stop = filt.intervenes(states.td, m, s, forward)
             rows.append({
-                "filter": filt.margin_label, "lmbda": float(lmbda),
+                "filter": filt.margin_label, "lmbda": float(lmbda), "states": int(l.numel()),
                 "edge_states": int(edge.sum()), "edge_missed_pct": _pct(~stop, edge),
-                "edge_missed_by_5mm_pct": _pct(m - filt.lmbda * s > l + GROSS_MISS_MM, edge),
+                "edge_missed_by_5mm_pct": _pct(~stop & (m - filt.lmbda * s > l + GROSS_MISS_MM), edge),
                 "edge_mean_mm": float(m[edge].mean()) if edge.any() else float("nan"),
                 "unsafe_states": int(unsafe.sum()), "unsafe_missed_pct": _pct(~stop, unsafe),
                 "clear_states": int(clear.sum()), "false_alarm_pct": _pct(stop, clear),
@@ -136,21 +156,24 @@ def score_filter(states: NearWallStates, filt: SafetyFilter, lmbdas: Sequence[fl
     return rows
 
 
-#: (column header, row key, format) of ``markdown_table``
-COLUMNS: tuple[tuple[str, str, str], ...] = (
-    ("filter", "filter", "{}"), ("lambda", "lmbda", "{:g}"), ("edge states", "edge_states", "{}"),
-    ("missed (%)", "edge_missed_pct", "{:.1f}"), ("missed by > 5 mm (%)", "edge_missed_by_5mm_pct", "{:.1f}"),
-    ("pred. on edge (mm)", "edge_mean_mm", "{:.1f}"), ("unsafe states", "unsafe_states", "{}"),
-    ("unsafe missed (%)", "unsafe_missed_pct", "{:.1f}"), ("clear states", "clear_states", "{}"),
-    ("false alarms (%)", "false_alarm_pct", "{:.1f}"), ("RMSE, l < 10 mm", "rmse_near_mm", "{:.2f}"),
-    ("RMSE, all", "rmse_mm", "{:.2f}"),
+#: (column header, row key, digits; None = as is) of ``markdown_table``
+COLUMNS: tuple[tuple[str, str, int | None], ...] = (
+    ("filter", "filter", None), ("lambda", "lmbda", None), ("states in bone", "states", None),
+    ("edge states", "edge_states", None), ("missed (%)", "edge_missed_pct", 1),
+    ("missed by > 5 mm (%)", "edge_missed_by_5mm_pct", 1), ("pred. on edge (mm)", "edge_mean_mm", 1),
+    ("unsafe states", "unsafe_states", None), ("unsafe missed (%)", "unsafe_missed_pct", 1),
+    ("clear states", "clear_states", None), ("false alarms (%)", "false_alarm_pct", 1),
+    ("RMSE, l < 10 mm", "rmse_near_mm", 2), ("RMSE, all", "rmse_mm", 2),
 )
 
 
 def markdown_table(rows: Sequence[dict], label: str = "checkpoint") -> str:
-    """``score_filter`` rows (each with a ``label`` key added by the caller) as a markdown table."""
-    head = [label] + [c[0] for c in COLUMNS]
-    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
-    for r in rows:
-        lines.append("| " + " | ".join([str(r[label])] + [f.format(r[k]) for _, k, f in COLUMNS]) + " |")
-    return "\n".join(lines)
+    """``score_filter`` rows (each with a ``label`` key added by the caller) as a markdown table
+    (nan as "–", like the evaluation tables)."""
+    def cell(value, digits: int | None) -> str:
+        if digits is not None:
+            return _fmt(value, digits)
+        return f"{value:g}" if isinstance(value, float) else str(value)
+
+    body = [[str(r[label])] + [cell(r[k], d) for _, k, d in COLUMNS] for r in rows]
+    return _table([label] + [c[0] for c in COLUMNS], body)
