@@ -4,11 +4,12 @@ The episodes are those of ``psp.evaluate seed=S episodes=N`` (one batch of N, se
 way), so the episode numbers match its episodes.csv.
 
     python experiments/individual_duke_cpu/unsafe_episodes.py runs/<run>/checkpoints/last.pt \
-        [--margin-mode forward_step] [--margin 0.5] [--side-guard] [--episodes 200] [--seed 12345]
+        [--margin-mode forward_step] [--margin 0.5] [--side-guard] [--lmbda 4] [--episodes 200] [--seed 12345]
 """
 import argparse
 from collections import Counter
 
+import numpy as np
 import torch
 from episodes import evaluate_episodes, unsafe_per_episode
 
@@ -21,8 +22,10 @@ ap.add_argument("--episodes", type=int, default=100)
 ap.add_argument("--seed", type=int, default=1000)
 ap.add_argument("--margin", type=float, default=None, help="filter margin (forward_step mode: buffer added to the step)")
 ap.add_argument("--side-guard", action="store_true", help="the filter's side guard (SafetyFilter)")
+ap.add_argument("--lmbda", type=float, default=None, help="filter lambda (default: the checkpoint's)")
 args = ap.parse_args()
-safety = {"margin_mode": args.margin_mode, "margin": args.margin, "side_guard": True if args.side_guard else None}
+safety = {"margin_mode": args.margin_mode, "margin": args.margin, "side_guard": True if args.side_guard else None,
+          "lmbda": args.lmbda}
 L, inst, ro = evaluate_episodes(args.checkpoint, args.episodes, args.seed, safety)
 names = ACTION_NAMES
 cost = ro["next", "cost"][..., 0]          # [N, T]
@@ -36,6 +39,17 @@ print("unsafe episodes", int(unsafe.sum()), "of", len(unsafe), "| filter interve
       round(100 * float(ro["filter_intervened"].float().mean()), 2))
 c = Counter()
 rows = []
+
+
+def line_off_gs(gs, tip: np.ndarray, axis: np.ndarray) -> tuple[float, float]:
+    """(offset mm, tilt rad) of the drill's line from the GS: the distance from the GS cancellous
+    entry e to where the line crosses the plane through e normal to the GS direction g, and the
+    angle between the axis and g (the ranges of safety.pose_states)."""
+    g, e = np.asarray(gs.direction, float), np.asarray(gs.entry, float)
+    cross = tip + np.dot(e - tip, g) / np.dot(axis, g) * axis
+    return float(np.linalg.norm(cross - e)), float(np.arccos(np.clip(np.dot(axis, g), -1.0, 1.0)))
+
+
 for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of psp.evaluate's episodes.csv
     if not (cost[i] > 0).any():  # unsafe at the start pose only
         rows.append((inst[int(ro["instance"][i, 0, 0])].name, i, "unsafe start pose"))
@@ -43,11 +57,15 @@ for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of 
     t = int(torch.nonzero(cost[i] > 0)[0])
     iid = int(ro["instance"][i, 0, 0])
     c[(names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]))] += 1
+    off, tilt = line_off_gs(inst[iid].gs, ro["privileged", "tip"][i, t].double().numpy(),
+                            ro["privileged", "rot"][i, t, :, 0].double().numpy())
     rows.append((inst[iid].name if hasattr(inst[iid], "name") else iid, i, t, names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]),
                  round(float(lsafe[i, t]), 1), round(float(m[i, t]), 1), round(float(s[i, t]), 2),
-                 round(float(ro["next", "penetration_mm"][i, t, 0]), 1), int((cost[i] > 0).sum())))
+                 round(float(ro["next", "penetration_mm"][i, t, 0]), 1), int((cost[i] > 0).sum()), round(off, 2),
+                 round(tilt, 3)))
 print("first unsafe step: (action, region before, region after) -> count", c.most_common())
-print("instance, episode, t, action, reg, reg2, true l_safe, pred mean, pred std, pen, unsafe steps")
+print("instance, episode, t, action, reg, reg2, true l_safe, pred mean, pred std, pen, unsafe steps, "
+      "line offset from the GS at its entry (mm), tilt from the GS (rad)")
 for r in rows:
     print(r)
 # ensemble quality on all steps
