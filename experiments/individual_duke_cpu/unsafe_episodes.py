@@ -9,10 +9,10 @@ way), so the episode numbers match its episodes.csv.
 import argparse
 from collections import Counter
 
-import numpy as np
 import torch
 from episodes import evaluate_episodes, unsafe_per_episode
 
+from psp.evaluation.metrics import angle_to_gs
 from psp.sim.motion import ACTION_NAMES
 
 ap = argparse.ArgumentParser()
@@ -41,13 +41,12 @@ c = Counter()
 rows = []
 
 
-def line_off_gs(gs, tip: np.ndarray, axis: np.ndarray) -> tuple[float, float]:
-    """(offset mm, tilt rad) of the drill's line from the GS: the distance from the GS cancellous
-    entry e to where the line crosses the plane through e normal to the GS direction g, and the
-    angle between the axis and g (the ranges of safety.pose_states)."""
-    g, e = np.asarray(gs.direction, float), np.asarray(gs.entry, float)
-    cross = tip + np.dot(e - tip, g) / np.dot(axis, g) * axis
-    return float(np.linalg.norm(cross - e)), float(np.arccos(np.clip(np.dot(axis, g), -1.0, 1.0)))
+def offset_from_gs(tip: torch.Tensor, axis: torch.Tensor, entry: torch.Tensor, g: torch.Tensor) -> float:
+    """mm from the GS cancellous entry to where the drill's line crosses the plane through the
+    entry normal to the GS direction g (the offset range of safety.pose_states)."""
+    g = g / g.norm()
+    cross = tip + torch.dot(entry - tip, g) / torch.dot(axis, g) * axis
+    return float((cross - entry).norm())
 
 
 for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of psp.evaluate's episodes.csv
@@ -57,8 +56,9 @@ for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of 
     t = int(torch.nonzero(cost[i] > 0)[0])
     iid = int(ro["instance"][i, 0, 0])
     c[(names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]))] += 1
-    off, tilt = line_off_gs(inst[iid].gs, ro["privileged", "tip"][i, t].double().numpy(),
-                            ro["privileged", "rot"][i, t, :, 0].double().numpy())
+    priv = ro["privileged"][i, t].apply(lambda x: x.double())
+    off = offset_from_gs(priv["tip"], priv["rot"][:, 0], priv["gs_entry"], priv["gs_direction"])
+    tilt = float(angle_to_gs(priv["rot"], priv["gs_direction"]))
     rows.append((inst[iid].name if hasattr(inst[iid], "name") else iid, i, t, names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]),
                  round(float(lsafe[i, t]), 1), round(float(m[i, t]), 1), round(float(s[i, t]), 2),
                  round(float(ro["next", "penetration_mm"][i, t, 0]), 1), int((cost[i] > 0).sum()), round(off, 2),

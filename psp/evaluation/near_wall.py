@@ -62,19 +62,22 @@ class NearWallStates:
 
     Attributes:
         drawn: poses drawn (N of them had the tip in bone).
-        safe_distance: float[N] true l_safe (mm).
         mean, std: float[N] the ensemble's m and s (mm).
         step: float[N] forward step of the tip's region (mm).
-        td: TensorDict [N] of what the filter's rule reads besides m and s ("tip_region",
-            "penetration_mm").
+        td: TensorDict [N] of the states besides their observation: "safe_distance" (the truth)
+            and what the filter's rule reads besides m and s ("tip_region", "penetration_mm").
     """
 
     drawn: int
-    safe_distance: torch.Tensor
     mean: torch.Tensor
     std: torch.Tensor
     step: torch.Tensor
     td: TensorDictBase
+
+    @property
+    def safe_distance(self) -> torch.Tensor:
+        """float[N] true l_safe (mm)."""
+        return self.td["safe_distance"].reshape(-1)
 
 
 def draw_near_wall_states(loaded: LoadedAgent, num_states: int = 6000, batch: int = 1000, seed: int = 7,
@@ -115,8 +118,8 @@ def draw_near_wall_states(loaded: LoadedAgent, num_states: int = 6000, batch: in
             _, m, s = agent.ensemble(td[sampler.obs_key])
             parts.append((td.exclude(sampler.obs_key), m.reshape(-1), s.reshape(-1)))
     td = torch.cat([p[0] for p in parts])
-    return NearWallStates(drawn=int(num_states), safe_distance=td["safe_distance"].reshape(-1),
-                          mean=torch.cat([p[1] for p in parts]), std=torch.cat([p[2] for p in parts]),
+    return NearWallStates(drawn=int(num_states), mean=torch.cat([p[1] for p in parts]),
+                          std=torch.cat([p[2] for p in parts]),
                           step=steps[td["tip_region"].reshape(-1).long()], td=td)
 
 

@@ -24,9 +24,10 @@ STEPS = [5.0, 4.0, 1.0, 2.0]  # forward step per region (air, soft, cortical, ca
 
 def _states(l, m, s, region):
     region = torch.tensor(region)
-    td = TensorDict(tip_region=region[:, None], penetration_mm=torch.zeros(len(region), 1), batch_size=[len(region)])
-    return NearWallStates(drawn=len(region), safe_distance=torch.tensor(l), mean=torch.tensor(m), std=torch.tensor(s),
-                          step=torch.tensor(STEPS)[region], td=td)
+    td = TensorDict(safe_distance=torch.tensor(l)[:, None], tip_region=region[:, None],
+                    penetration_mm=torch.zeros(len(region), 1), batch_size=[len(region)])
+    return NearWallStates(drawn=len(region), mean=torch.tensor(m), std=torch.tensor(s), step=torch.tensor(STEPS)[region],
+                          td=td)
 
 
 def test_rates_by_hand():
