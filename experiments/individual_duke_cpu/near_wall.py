@@ -4,13 +4,17 @@ drawn around the GS lines independently of any policy, for every checkpoint
 
     python experiments/individual_duke_cpu/near_wall.py runs/A/checkpoints/last.pt runs/B/... \
         [--states 6000] [--seed 7] [--offset 3] [--tilt 0.1] [--depth 0 20] [--lmbdas 1 4 16] \
-        [--margin-mode forward_step --margin 0.5]
+        [--margin-mode forward_step --margin 0.5] [--pool]
+
+--pool adds a row for all the checkpoints' ensembles pooled into the first one's filter
+(``psp.evaluation.evaluator.pool_ensembles``; put first a checkpoint whose env has every view).
 """
 import argparse
 
 import torch
 
 from psp.evaluation import load_agent
+from psp.evaluation.evaluator import pool_ensembles
 from psp.evaluation.near_wall import draw_near_wall_states, markdown_table, score_filter
 
 ap = argparse.ArgumentParser()
@@ -25,13 +29,17 @@ ap.add_argument("--human", default=None, help="default: the first checkpoint's f
 ap.add_argument("--lmbdas", type=float, nargs="+", default=None, help="filter lambdas, one row each (default: the checkpoint's)")
 ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_step"], help="default: the checkpoint's")
 ap.add_argument("--margin", type=float, default=None, help="mm (forward_step mode: the buffer); default: the checkpoint's")
+ap.add_argument("--pool", action="store_true", help="also score all the ensembles pooled into the first's filter")
 args = ap.parse_args()
 torch.set_num_threads(1)
 
 human = args.human
 rows = []
-for ckpt in args.checkpoints:
-    loaded = load_agent(ckpt, safety={"margin_mode": args.margin_mode, "margin": args.margin})
+filters = [load_agent(ckpt, safety={"margin_mode": args.margin_mode, "margin": args.margin})
+           for ckpt in args.checkpoints]
+if args.pool:
+    filters.append(pool_ensembles(filters[0], filters[1:]))
+for loaded in filters:
     human = human or list(loaded.protocol.eval_humans)[0]  # one human for all: the same states
     states = draw_near_wall_states(loaded, args.states, args.batch, args.seed, args.offset, args.tilt, args.depth,
                                    human)

@@ -3,8 +3,8 @@
 - ``rollout``: N trajectories through the batched env, seeded, the same episodes for every policy.
 - ``metrics``: angle and entry point against the GS, Gertzbein-Robbins-style breach grades.
 - ``tables``: per-episode rows, summaries, Table 2 / details / trade-off markdown, CSV I/O.
-- ``evaluator``: load a checkpoint, evaluate it without / with the filter and over lambdas,
-  scripted references, write the results folder.
+- ``evaluator``: load a checkpoint (and pool other runs' ensembles into its filter), evaluate it
+  without / with the filter and over lambdas, scripted references, write the results folder.
 - ``near_wall``: the filter's verdicts on states drawn around the GS lines, independent of any
   policy (misses at the walls, false alarms).
 - ``gather``: combine run folders and evaluations under a folder into one Table 2.
@@ -24,6 +24,7 @@ from psp.evaluation.evaluator import (
     find_checkpoint,
     is_run_folder,
     load_agent,
+    pool_ensembles,
     write_results,
 )
 from psp.evaluation.metrics import GRADES, DrillGrader, angle_to_gs
@@ -33,5 +34,5 @@ from psp.evaluation.tables import SUMMARY_COLUMNS, read_csv, summarize
 __all__ = [
     "DrillGrader", "EvaluationResult", "GRADES", "LeakageWarning", "LoadedAgent", "SUMMARY_COLUMNS",
     "Trajectories", "angle_to_gs", "evaluate_agent", "evaluate_run_folder", "evaluate_scripted",
-    "find_checkpoint", "is_run_folder", "load_agent", "read_csv", "rollout", "summarize", "write_results",
+    "find_checkpoint", "is_run_folder", "load_agent", "pool_ensembles", "read_csv", "rollout", "summarize", "write_results",
 ]

@@ -4,7 +4,8 @@ Modes (``psp.evaluation.config.EvaluateConfig``): ``gather=DIR``, ``run=DIR`` / 
 (learned policy, without and with the filter, ``lambdas`` swept on the same episodes,
 ``references`` alongside), ``policy=NAME`` (scripted reference rows). For a run, the env and
 anatomy are the run's own; command-line ``env.*`` / ``anatomy.*`` overrides apply on top of them
-(e.g. ``anatomy.levels=[L3]``), and ``safety.*`` overrides the filter.
+(e.g. ``anatomy.levels=[L3]``), ``safety.*`` overrides the filter, and ``pool=[RUN_B, ...]``
+gives the filter the heads of further runs' safety ensembles (``evaluator.pool_ensembles``).
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def _check(cfg: DictConfig) -> str:
         raise ValueError(f"give only one of run, checkpoint, policy, gather (got {modes})")
     if cfg.filter not in FILTER_MODES:
         raise ValueError(f"filter must be one of {FILTER_MODES}, got {cfg.filter!r}")
+    if cfg.pool and modes[0] not in ("run", "checkpoint"):
+        raise ValueError(f"pool=[...] adds safety ensembles to a learned policy's filter: give run= or checkpoint= "
+                         f"with it, not {modes[0]}=")
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
     return modes[0]
@@ -84,6 +88,10 @@ def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[st
                                 figure_episodes=int(cfg.figure_episodes), mesh=bool(cfg.mesh))
     ckpt = ev.find_checkpoint(cfg.run, cfg.which) if mode == "run" else Path(cfg.checkpoint)
     loaded = ev.load_agent(ckpt, OmegaConf.to_container(cfg.safety, resolve=True), device=cfg.device)
+    if cfg.pool:  # run folders or checkpoint files whose ensembles join the filter
+        pooled = [ev.load_agent(ev.find_checkpoint(p, cfg.which) if Path(p).is_dir() else Path(p), device=cfg.device)
+                  for p in cfg.pool]
+        loaded = ev.pool_ensembles(loaded, pooled)
     anatomy_over = _cli_overrides(overrides, "anatomy")
     if anatomy_over:
         loaded.config = OmegaConf.merge(loaded.config, {"anatomy": anatomy_over})

@@ -19,6 +19,7 @@ a ``LeakageWarning`` naming the human (its result is not a held-out result).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import warnings
@@ -70,6 +71,8 @@ class LoadedAgent:
         frames: env frames the checkpoint was trained for.
         safety_grid_shape: cells of the grid the safety ensemble reads (``safety.obs_key``;
             ``grid_shape`` for checkpoints from before the fine view).
+        pooled: further checkpoints whose ensembles the filter reads together with this one's
+            (``pool_ensembles``); empty for one checkpoint.
     """
 
     source: str
@@ -81,6 +84,11 @@ class LoadedAgent:
     grid_shape: tuple[int, int, int]
     frames: int
     safety_grid_shape: tuple[int, int, int]
+    pooled: tuple[LoadedAgent, ...] = ()
+
+    def safety_grids(self) -> list[tuple[LoadedAgent, str, tuple[int, int, int]]]:
+        """(checkpoint, grid key, cells) of every ensemble the filter reads: this one's, then the pooled."""
+        return [(a, str(a.config.safety.obs_key), tuple(a.safety_grid_shape)) for a in (self, *self.pooled)]
 
 
 @dataclass
@@ -173,6 +181,47 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
                        agent=agent, grid_shape=grid_shape, frames=int(state["frames"]), safety_grid_shape=safety_shape)
 
 
+#: env keys that fix what an observation grid shows: a pooled ensemble must see its own view
+VIEW_KEYS = {"observation": ("obs_shape", "obs_cell", "obs_center"),
+             "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center")}
+
+
+def _view(cfg: DictConfig, key: str) -> dict[str, Any]:
+    env = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else {}
+    return {k: (list(env[k]) if isinstance(env.get(k), (list, tuple)) else env.get(k)) for k in VIEW_KEYS[key]}
+
+
+def pool_ensembles(loaded: LoadedAgent, others: Sequence[LoadedAgent]) -> LoadedAgent:
+    """``loaded`` with a filter that reads the heads of its own ensemble and of every ``others``
+    checkpoint's together (``psp.models.PooledSafety``: mean and spread over all heads).
+
+    The policy, the env config (start poses, noise, views) and the filter's settings (lambda,
+    margin) stay ``loaded``'s; each pooled ensemble reads its own grid key, so the env must give
+    that grid as the pooled run was trained on it (same view shape, cell and centre), else
+    ``CheckpointError``. Returns a new ``LoadedAgent`` named "<source>+<other>+..".
+    """
+    from psp.models import PooledSafety
+
+    if not others:
+        return loaded
+    for other in others:
+        key = str(other.config.safety.obs_key)
+        if key not in VIEW_KEYS:
+            raise runs.CheckpointError(f"checkpoint {other.checkpoint}: safety.obs_key={key!r} is not a grid psp knows")
+        mine, theirs = _view(loaded.config, key), _view(other.config, key)
+        if mine != theirs:
+            raise runs.CheckpointError(
+                f"cannot pool the ensemble of {other.checkpoint} into {loaded.checkpoint}'s filter: it reads "
+                f"{key!r} with env {theirs}, the first checkpoint's env gives {mine}. Put first a checkpoint "
+                "whose env has every view the pooled ensembles read (e.g. the one trained with env.fine_obs_*)"
+            )
+    device = next(loaded.agent.ensemble.parameters()).device
+    members = [(a.agent.ensemble.to(device), str(a.config.safety.obs_key)) for a in (loaded, *others)]
+    agent = dataclasses.replace(loaded.agent, safety=PooledSafety(members))
+    return dataclasses.replace(loaded, agent=agent, pooled=tuple(others),
+                               source="+".join([loaded.source, *(o.source for o in others)]))
+
+
 def check_leakage(loaded: LoadedAgent, humans: Sequence[str]) -> list[str]:
     """Warn (``LeakageWarning``) for every test human a cross-validation checkpoint trained on."""
     notes = []
@@ -226,15 +275,15 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
             "(drop env.obs_shape / env.obs_cell overrides)"
         )
-    key = str(loaded.config.safety.obs_key)
-    want = loaded.safety_grid_shape
-    got = tuple(int(s) for s in env.observation_spec[key].shape[-3:]) if key in env.observation_spec.keys() else None
-    if got != tuple(want):
-        raise runs.CheckpointError(
-            f"checkpoint {loaded.checkpoint}'s safety ensemble reads {key!r} grids of {list(want)} cells, the "
-            f"evaluation env gives {list(got) if got else 'none'}: evaluate with the run's own env config "
-            "(drop env.fine_obs_* overrides)"
-        )
+    for owner, key, want in loaded.safety_grids():
+        spec = env.observation_spec
+        got = tuple(int(s) for s in spec[key].shape[-3:]) if key in spec.keys() else None
+        if got != want:
+            raise runs.CheckpointError(
+                f"checkpoint {owner.checkpoint}'s safety ensemble reads {key!r} grids of {list(want)} cells, the "
+                f"evaluation env gives {list(got) if got else 'none'}: evaluate with the run's own env config "
+                "(drop env.fine_obs_* overrides)"
+            )
 
 
 def _labels(source: str, protocol: str, policy: str, role: str, filt: bool, lmbda: float, margin: str,
@@ -318,6 +367,10 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
                            f"{list(loaded.protocol.train_humans)}, {loaded.frames} frames); {episodes} episodes "
                            f"per policy and human, seed {seed}, {'deterministic' if deterministic else 'sampled'} "
                            f"actions; filter lambda {default_lmbda:g}, margin {margin}")
+    if loaded.pooled:
+        result.notes.insert(1, "filter: the heads of " + ", ".join(
+            f"{a.checkpoint} ({a.agent.ensemble.num_heads}, reading {k})" for a, k, _ in loaded.safety_grids())
+            + " pooled (mean and spread over all)")
     return result
 
 

@@ -84,7 +84,8 @@ def draw_near_wall_states(loaded: LoadedAgent, num_states: int = 6000, batch: in
                           offset_mm: float = 3.0, tilt_rad: float = 0.1,
                           depth_mm: Sequence[float] = (0.0, 20.0), human: str | None = None) -> NearWallStates:
     """Draw ``num_states`` poses around ``human``'s GS lines (batches of ``batch`` drills) and run
-    the checkpoint's ensemble on them; states with the tip out of bone are dropped.
+    the checkpoint's ensemble on them (the pooled ensembles with ``pool_ensembles``); states with
+    the tip out of bone are dropped.
 
     Args:
         loaded: the checkpoint (``load_agent``).
@@ -106,8 +107,9 @@ def draw_near_wall_states(loaded: LoadedAgent, num_states: int = 6000, batch: in
     env = make_eval_env(cfg.env, build_human_instances(cfg.anatomy, human), batch, batch, 0, device,
                         observation=True)
     check_env_grids(loaded, env)
+    keys = [key for _, key, _ in loaded.safety_grids()]  # one per ensemble the filter reads (pooled: several)
     sampler = GSPoseStates(env, offset_mm=offset_mm, tilt_rad=tilt_rad, depth_mm=list(depth_mm), seed=seed,
-                           obs_key=str(cfg.safety.obs_key))
+                           obs_key=keys)
     steps = torch.tensor(forward_steps(cfg), dtype=torch.float32, device=device)  # mm per tip region
     parts, left = [], int(num_states)
     with torch.no_grad():
@@ -115,8 +117,9 @@ def draw_near_wall_states(loaded: LoadedAgent, num_states: int = 6000, batch: in
             td = sampler.sample()[:left]
             left -= td.shape[0]
             td = td[td["tip_region"].reshape(-1) >= REGION_CORTICAL]
-            _, m, s = agent.ensemble(td[sampler.obs_key])
-            parts.append((td.exclude(sampler.obs_key), m.reshape(-1), s.reshape(-1)))
+            out = agent.safety(td.select(*sampler.obs_keys))  # the filter's own ensemble module
+            m, s = out["safety_mean"], out["safety_std"]
+            parts.append((td.exclude(*sampler.obs_keys), m.reshape(-1), s.reshape(-1)))
     td = torch.cat([p[0] for p in parts])
     return NearWallStates(drawn=int(num_states), mean=torch.cat([p[1] for p in parts]),
                           std=torch.cat([p[2] for p in parts]),

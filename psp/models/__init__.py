@@ -6,6 +6,7 @@ from psp.models.factory import Agent, make_agent
 from psp.models.safety import (
     BACKWARD_ACTION,
     EnsembleLinear,
+    PooledSafety,
     SafetyEnsemble,
     SafetyFilter,
     bootstrap_weights,
@@ -20,6 +21,7 @@ __all__ = [
     "Agent",
     "EnsembleLinear",
     "GridEncoder",
+    "PooledSafety",
     "SafetyEnsemble",
     "SafetyFilter",
     "bootstrap_weights",

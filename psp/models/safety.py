@@ -121,6 +121,47 @@ def make_safety_module(ensemble: SafetyEnsemble, obs_key: str = "observation") -
     )
 
 
+class PooledSafety(TensorDictModuleBase):
+    """Several safety ensembles read as one: the filter sees the mean and spread over all heads.
+
+    Ensembles trained in separate runs (own CNN, own bootstrap and pose-state draws, possibly
+    another view of the anatomy) err in different places; pooled, a state that one run's heads
+    think safe and another's do not gets a low mean and a wide spread, so the filter's lower
+    bound ``m - lmbda * s`` falls. With members of K_1 .. K_n heads:
+
+        pred = [pred_1, .., pred_n]  float[*B, K_1 + .. + K_n] (mm)
+        m = mean(pred),  s = population std(pred)  (over all heads, as ``SafetyEnsemble``)
+
+    Args:
+        members: (ensemble, obs_key) pairs; member i reads grid ``obs_key_i`` (its own training
+            view, e.g. "observation" or "observation_fine").
+
+    Reads every member's ``obs_key``; writes "safety_pred" float[*B, sum K], "safety_mean" and
+    "safety_std" float[*B, 1] (mm), the keys ``make_safety_module`` writes, so ``SafetyFilter``
+    and the rollouts take it unchanged.
+    """
+
+    def __init__(self, members: Sequence[tuple[SafetyEnsemble, str]]):
+        super().__init__()
+        if len(members) < 1:
+            raise ValueError("PooledSafety needs at least one (ensemble, obs_key) member")
+        self.ensembles = nn.ModuleList([e for e, _ in members])
+        self.obs_keys = [str(k) for _, k in members]
+        self.in_keys = list(dict.fromkeys(self.obs_keys))  # each grid once, in member order
+        self.out_keys = ["safety_pred", "safety_mean", "safety_std"]
+
+    @property
+    def num_heads(self) -> int:
+        return sum(e.num_heads for e in self.ensembles)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        pred = torch.cat([e.predict(td.get(k)) for e, k in zip(self.ensembles, self.obs_keys, strict=True)], dim=-1)
+        td.set("safety_pred", pred)
+        td.set("safety_mean", pred.mean(-1, keepdim=True))
+        td.set("safety_std", pred.std(-1, correction=0, keepdim=True))
+        return td
+
+
 def bootstrap_weights(
     num_heads: int, batch_size: int, generator: torch.Generator | None = None, device=None
 ) -> torch.Tensor:

@@ -46,12 +46,13 @@ class GSPoseStates:
         tilt_rad: largest angle between the axis and the GS direction (rad).
         depth_mm: (low, high) range of the tip's position along the axis from the entry (mm).
         seed: seed of the pose generator (the env's own generator draws the surface noise).
-        obs_key: the observation the ensemble reads ("observation" or "observation_fine"); only
-            that grid is returned.
+        obs_key: the observation the ensemble reads ("observation" or "observation_fine"), or
+            several (pooled ensembles reading different views); only those grids are returned.
     """
 
     def __init__(self, env, offset_mm: float = 4.0, tilt_rad: float = 0.15,
-                 depth_mm: Sequence[float] = (-20.0, 60.0), seed: int = 0, obs_key: str = "observation"):
+                 depth_mm: Sequence[float] = (-20.0, 60.0), seed: int = 0,
+                 obs_key: str | Sequence[str] = "observation"):
         if len(depth_mm) != 2:
             raise ValueError(f"safety.pose_states.depth_mm must be [low, high] (mm), got {list(depth_mm)}")
         lo, hi = (float(v) for v in depth_mm)
@@ -66,9 +67,12 @@ class GSPoseStates:
         self.direction = torch.tensor(np.stack([g.direction for g in gs]), dtype=torch.float32, device=dev)  # [I, 3]
         self.generator = torch.Generator(device=dev)
         self.set_seed(seed)
-        if obs_key not in env.observation_spec.keys():
-            raise ValueError(f"GSPoseStates needs an env with the observation {obs_key!r} on")
-        self.obs_key = obs_key
+        keys = [obs_key] if isinstance(obs_key, str) else [str(k) for k in obs_key]
+        for key in keys:
+            if key not in env.observation_spec.keys():
+                raise ValueError(f"GSPoseStates needs an env with the observation {key!r} on")
+        self.obs_keys = tuple(dict.fromkeys(keys))
+        self.obs_key = self.obs_keys[0]
 
     def set_seed(self, seed: int) -> None:
         """Re-seed the pose generator and the env's (surface noise): a resumed run draws new states."""
@@ -103,9 +107,9 @@ class GSPoseStates:
 
     @torch.no_grad()
     def sample(self) -> TensorDict:
-        """TensorDict [M]: ``obs_key`` uint8[M, X, Y, Z], "safe_distance", "penetration_mm" float[M, 1],
+        """TensorDict [M]: each ``obs_key`` uint8[M, X, Y, Z], "safe_distance", "penetration_mm" float[M, 1],
         "tip_region" int64[M, 1] of M freshly drawn poses."""
         inst, tip, rot = self.poses()
         scale = torch.ones(self.num_states, 3, device=self.env.device)
         td = self.env.reset(tip=tip, rot=rot, instance=inst, scale=scale)
-        return td.select(self.obs_key, *STATE_KEYS)
+        return td.select(*self.obs_keys, *STATE_KEYS)

@@ -40,10 +40,14 @@ def make_run(run_dir: str | Path, protocol: str = "individual", human: str | Non
     run_dir = Path(run_dir)
     cfg = train_config(protocol, human, holdout, **over)
     grid_shape = list(cfg.env.obs_shape)
-    agent = make_agent(grid_shape, cfg.model, cfg.safety)
+    # the ensemble reads the fine view when safety.obs_key says so (as psp.train records it)
+    fine = cfg.safety.obs_key == "observation_fine"
+    safety_shape = list(cfg.env.fine_obs_shape) if fine else grid_shape
+    agent = make_agent(grid_shape, cfg.model, cfg.safety, safety_grid_shape=safety_shape)
     runs.atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     runs.save_checkpoint(run_dir, "last", {
         "format": runs.CHECKPOINT_FORMAT, "frames": 0, "batches": 0, "config": OmegaConf.to_container(cfg, resolve=True),
-        "grid_shape": grid_shape, "modules": agent.modules().state_dict(), "optimizers": {},
+        "grid_shape": grid_shape, "safety_grid_shape": safety_shape, "modules": agent.modules().state_dict(),
+        "optimizers": {},
     })
     return run_dir

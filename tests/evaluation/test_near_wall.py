@@ -69,14 +69,6 @@ def test_rates_by_hand():
     assert "| 0 | – |" in table.splitlines()[3]  # no clear states: no rate
 
 
-@pytest.fixture(scope="module")
-def runs_dir(tmp_path_factory):
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield tmp_path_factory.mktemp("runs")
-    torch.set_num_threads(n)
-
-
 def _load(runs_dir, seed):
     return ev.load_agent(ev.find_checkpoint(make_run(runs_dir / f"individual__Duke__{seed}__x", seed=seed)))
 

@@ -6,6 +6,7 @@ from tensordict import TensorDict
 
 from psp.config import ModelConfig, SafetyConfig
 from psp.models import BACKWARD_ACTION, EnsembleLinear, SafetyFilter, bootstrap_weights, make_agent
+from psp.models.safety import PooledSafety, SafetyEnsemble
 
 GRID = (32, 32, 16)
 
@@ -182,3 +183,50 @@ def test_bootstrap_weights_differ_between_heads():
             # independent heads: correlation near 0
             c = torch.corrcoef(torch.stack([w[:, i], w[:, j]]))[0, 1]
             assert abs(c.item()) < 0.06
+
+
+class _Fixed(SafetyEnsemble):
+    """An ensemble whose heads predict fixed values (mm), whatever the grid."""
+
+    def __init__(self, values):
+        nn_encoder = torch.nn.Identity()
+        nn_encoder.feature_dim = 1
+        super().__init__(nn_encoder, num_heads=len(values))
+        self.values = torch.tensor(values, dtype=torch.float32)
+
+    def predict(self, obs):
+        return self.values.expand(*obs.shape[:-3], -1)
+
+
+def test_pooled_safety_by_hand():
+    # heads [1, 3] and [5, 5, 5]: pooled m = 19 / 5 = 3.8, s^2 = (1 + 9 + 75) / 5 - 3.8^2 = 2.56, s = 1.6
+    pooled = PooledSafety([(_Fixed([1.0, 3.0]), "observation"), (_Fixed([5.0, 5.0, 5.0]), "observation_fine")])
+    assert pooled.in_keys == ["observation", "observation_fine"] and pooled.num_heads == 5
+    td = TensorDict(observation=torch.zeros(2, 4, 4, 4, dtype=torch.uint8),
+                    observation_fine=torch.zeros(2, 2, 2, 2, dtype=torch.uint8), action=torch.tensor([0, 0]),
+                    batch_size=[2])
+    pooled(td)
+    assert td["safety_pred"].tolist() == [[1.0, 3.0, 5.0, 5.0, 5.0]] * 2
+    assert td["safety_mean"].reshape(-1).tolist() == pytest.approx([3.8, 3.8])
+    assert td["safety_std"].reshape(-1).tolist() == pytest.approx([1.6, 1.6])
+    # the second ensemble alone (m 5, s 0) lets a step needing 2.5 mm pass; pooled, 3.8 - 1.6 = 2.2 < 2.5 stops it
+    SafetyFilter(lmbda=1.0, margin=2.5)(td)
+    assert td["filter_intervened"].tolist() == [True, True]
+    alone = _heads_td([[5.0, 5.0, 5.0]], actions=[0])
+    assert not SafetyFilter(lmbda=1.0, margin=2.5)(alone)["filter_intervened"].item()
+
+
+def test_pooled_safety_members_read_their_own_grid():
+    fine = (16, 16, 8)
+    a = make_agent(GRID, _model(), SafetyConfig(num_heads=5)).ensemble
+    b = make_agent(GRID, _model(), SafetyConfig(num_heads=3), safety_grid_shape=fine).ensemble
+    obs = torch.randint(0, 3, (4, *GRID), dtype=torch.uint8)
+    obs_fine = torch.randint(0, 3, (4, *fine), dtype=torch.uint8)
+    td = PooledSafety([(a, "observation"), (b, "observation_fine")])(
+        TensorDict(observation=obs, observation_fine=obs_fine, batch_size=[4]))
+    with torch.no_grad():
+        want = torch.cat([a.predict(obs), b.predict(obs_fine)], -1)
+    assert td["safety_pred"].shape == (4, 8) and torch.allclose(td["safety_pred"], want)
+    assert torch.allclose(td["safety_std"], want.std(-1, correction=0, keepdim=True))
+    with pytest.raises(ValueError, match="at least one"):
+        PooledSafety([])

@@ -74,3 +74,8 @@ def test_only_the_ensembles_grid_is_returned(instances):
     env = DrillEnv(instances, num_envs=2, seed=0, fine_obs_shape=(8, 4, 4), **FAST)
     td = GSPoseStates(env, obs_key="observation_fine").sample()
     assert set(td.keys()) == {"observation_fine", *STATE_KEYS} and td["observation_fine"].shape == (2, 8, 4, 4)
+    both = GSPoseStates(env, obs_key=["observation_fine", "observation", "observation_fine"])  # pooled ensembles
+    assert both.obs_keys == ("observation_fine", "observation") and both.obs_key == "observation_fine"
+    assert set(both.sample().keys()) == {"observation_fine", "observation", *STATE_KEYS}
+    with pytest.raises(ValueError, match="observation 'observation_back' on"):
+        GSPoseStates(env, obs_key=["observation", "observation_back"])
