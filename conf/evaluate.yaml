@@ -27,7 +27,7 @@ safety:                  # filter overrides on top of the checkpoint's (null = k
   margin_mode: null      # constant | forward_step
   side_guard: null       # true: also back out of sideways / turning steps with the tip out of bone, the shaft in it
 references: []           # scripted policies on the same episodes, e.g. [gs_follower,random]
-pool: []                 # run folders / checkpoints whose safety ensembles join the filter (heads pooled), e.g. [runs/B]
+pool: []                 # run folders (their <which>.pt) / checkpoints whose safety ensembles join the filter (heads pooled), e.g. [runs/B]
 device: cpu
 num_threads: 1
 gather: null

@@ -31,6 +31,8 @@ ap.add_argument("--margin-mode", default=None, choices=["constant", "forward_ste
 ap.add_argument("--margin", type=float, default=None, help="mm (forward_step mode: the buffer); default: the checkpoint's")
 ap.add_argument("--pool", action="store_true", help="also score all the ensembles pooled into the first's filter")
 args = ap.parse_args()
+if args.pool and len(args.checkpoints) < 2:
+    ap.error("--pool needs at least two checkpoints")
 torch.set_num_threads(1)
 
 human = args.human

@@ -52,9 +52,27 @@ def _check(cfg: DictConfig) -> str:
     if cfg.pool and modes[0] not in ("run", "checkpoint"):
         raise ValueError(f"pool=[...] adds safety ensembles to a learned policy's filter: give run= or checkpoint= "
                          f"with it, not {modes[0]}=")
+    if cfg.pool and cfg.filter == "without":
+        raise ValueError("pool=[...] changes the filter only, and filter=without evaluates no filter: "
+                         "use filter=with or filter=both")
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
     return modes[0]
+
+
+def _pool_checkpoint(entry: str, which: str) -> Path:
+    """The checkpoint of a ``pool`` entry: a run folder's ``checkpoints/<which>.pt``, or a .pt file."""
+    from psp.evaluation import evaluator as ev
+
+    p = Path(entry)
+    if not p.exists():
+        raise FileNotFoundError(f"pool entry {entry!r}: no such run folder or checkpoint file")
+    if p.is_dir():
+        if not ev.is_run_folder(p):
+            raise ValueError(f"pool entry {entry!r} is a folder but not a psp run folder (config.yaml and "
+                             "checkpoints/ from python -m psp.train): give run folders or .pt checkpoint files")
+        return ev.find_checkpoint(p, which)
+    return p
 
 
 def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[str] = ()) -> dict[str, Path]:
@@ -89,9 +107,8 @@ def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[st
     ckpt = ev.find_checkpoint(cfg.run, cfg.which) if mode == "run" else Path(cfg.checkpoint)
     loaded = ev.load_agent(ckpt, OmegaConf.to_container(cfg.safety, resolve=True), device=cfg.device)
     if cfg.pool:  # run folders or checkpoint files whose ensembles join the filter
-        pooled = [ev.load_agent(ev.find_checkpoint(p, cfg.which) if Path(p).is_dir() else Path(p), device=cfg.device)
-                  for p in cfg.pool]
-        loaded = ev.pool_ensembles(loaded, pooled)
+        loaded = ev.pool_ensembles(loaded, [ev.load_agent(_pool_checkpoint(p, cfg.which), device=cfg.device)
+                                            for p in cfg.pool])
     anatomy_over = _cli_overrides(overrides, "anatomy")
     if anatomy_over:
         loaded.config = OmegaConf.merge(loaded.config, {"anatomy": anatomy_over})

@@ -51,7 +51,7 @@ class EvaluateConfig:
     lambdas: list[float] = field(default_factory=list)  # extra lambdas: the trade-off, no retraining
     safety: SafetyOverrides = field(default_factory=SafetyOverrides)
     references: list[str] = field(default_factory=list)  # scripted policies evaluated on the same episodes
-    pool: list[str] = field(default_factory=list)  # run folders / checkpoints whose ensembles join the filter's
+    pool: list[str] = field(default_factory=list)  # run folders (their <which>.pt) / checkpoints: ensembles joining the filter
     anatomy: Any = None  # anatomy for scripted policies (group conf/anatomy); runs use their own
     env: Any = None  # env for scripted policies (group conf/env); runs use their own + env.* overrides
     device: str = "cpu"

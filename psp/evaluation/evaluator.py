@@ -181,14 +181,20 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
                        agent=agent, grid_shape=grid_shape, frames=int(state["frames"]), safety_grid_shape=safety_shape)
 
 
-#: env keys that fix what an observation grid shows: a pooled ensemble must see its own view
+#: env keys that fix what an observation grid shows: an ensemble must read the view it trained on
 VIEW_KEYS = {"observation": ("obs_shape", "obs_cell", "obs_center"),
              "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center")}
+#: env keys that define the heads' target l_safe (SPEC 5): pooled heads must regress the same one
+TARGET_KEYS = ("l_max", "tip_exit_fraction", "wall_breach", "wall_tolerance")
 
 
-def _view(cfg: DictConfig, key: str) -> dict[str, Any]:
-    env = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else {}
-    return {k: (list(env[k]) if isinstance(env.get(k), (list, tuple)) else env.get(k)) for k in VIEW_KEYS[key]}
+def _sim_config(cfg: DictConfig):
+    """The ``SimConfig`` a training config's env section gives (defaults filled in, types normalised)."""
+    from psp.envs.factory import split_env_config
+    from psp.sim.config import SimConfig
+
+    return SimConfig(**split_env_config(OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None
+                                        else {})[0])
 
 
 def pool_ensembles(loaded: LoadedAgent, others: Sequence[LoadedAgent]) -> LoadedAgent:
@@ -196,35 +202,52 @@ def pool_ensembles(loaded: LoadedAgent, others: Sequence[LoadedAgent]) -> Loaded
     checkpoint's together (``psp.models.PooledSafety``: mean and spread over all heads).
 
     The policy, the env config (start poses, noise, views) and the filter's settings (lambda,
-    margin) stay ``loaded``'s; each pooled ensemble reads its own grid key, so the env must give
-    that grid as the pooled run was trained on it (same view shape, cell and centre), else
-    ``CheckpointError``. Returns a new ``LoadedAgent`` named "<source>+<other>+..".
+    margin) stay ``loaded``'s; ``agent.ensemble`` and ``safety_grid_shape`` still describe
+    ``loaded``'s own ensemble, ``pooled`` the others. Each pooled ensemble reads its own grid key:
+    ``check_env_grids`` (run by every evaluation) checks that the env gives it the view it was
+    trained on. Raises ``CheckpointError`` for a checkpoint given twice, heads trained on another
+    target (``TARGET_KEYS``: l_max, ...) and ensembles on other devices; ``ValueError`` for an
+    already pooled agent (pool all checkpoints in one call). Returns a new ``LoadedAgent`` named
+    "<source>+<other>+..". ``check_leakage`` looks at every pooled checkpoint's protocol too.
     """
     from psp.models import PooledSafety
 
     if not others:
         return loaded
-    for other in others:
-        key = str(other.config.safety.obs_key)
-        if key not in VIEW_KEYS:
-            raise runs.CheckpointError(f"checkpoint {other.checkpoint}: safety.obs_key={key!r} is not a grid psp knows")
-        mine, theirs = _view(loaded.config, key), _view(other.config, key)
-        if mine != theirs:
-            raise runs.CheckpointError(
-                f"cannot pool the ensemble of {other.checkpoint} into {loaded.checkpoint}'s filter: it reads "
-                f"{key!r} with env {theirs}, the first checkpoint's env gives {mine}. Put first a checkpoint "
-                "whose env has every view the pooled ensembles read (e.g. the one trained with env.fine_obs_*)"
-            )
+    everyone = (loaded, *others)
+    if any(a.pooled for a in everyone):
+        raise ValueError("pool_ensembles takes checkpoints loaded one by one (load_agent): pool them all in one call")
+    paths = [a.checkpoint.resolve() for a in everyone]
+    twice = sorted({str(p) for p in paths if paths.count(p) > 1})
+    if twice:
+        raise runs.CheckpointError(f"checkpoint(s) {twice} given twice: pooling an ensemble with itself only "
+                                   "repeats its heads (the mean and spread stay the same)")
+    target = {k: getattr(_sim_config(loaded.config), k) for k in TARGET_KEYS}
     device = next(loaded.agent.ensemble.parameters()).device
-    members = [(a.agent.ensemble.to(device), str(a.config.safety.obs_key)) for a in (loaded, *others)]
+    for other in others:
+        theirs = {k: getattr(_sim_config(other.config), k) for k in TARGET_KEYS}
+        if theirs != target:
+            diff = {k: (target[k], theirs[k]) for k in TARGET_KEYS if theirs[k] != target[k]}
+            raise runs.CheckpointError(
+                f"cannot pool the ensemble of {other.checkpoint} into {loaded.checkpoint}'s filter: its heads regress "
+                f"another l_safe (env keys, first vs pooled: {diff}); pool ensembles trained with the same env.l_max, "
+                "env.tip_exit_fraction, env.wall_breach and env.wall_tolerance"
+            )
+        if next(other.agent.ensemble.parameters()).device != device:
+            raise runs.CheckpointError(f"checkpoint {other.checkpoint} is loaded on another device than "
+                                       f"{loaded.checkpoint}: load all of them with the same device=")
+    members = [(a.agent.ensemble, str(a.config.safety.obs_key)) for a in everyone]
     agent = dataclasses.replace(loaded.agent, safety=PooledSafety(members))
     return dataclasses.replace(loaded, agent=agent, pooled=tuple(others),
-                               source="+".join([loaded.source, *(o.source for o in others)]))
+                               source="+".join(a.source for a in everyone))
 
 
 def check_leakage(loaded: LoadedAgent, humans: Sequence[str]) -> list[str]:
-    """Warn (``LeakageWarning``) for every test human a cross-validation checkpoint trained on."""
+    """Warn (``LeakageWarning``) for every test human a cross-validation checkpoint trained on
+    (the pooled checkpoints' too: their ensembles act in the filter)."""
     notes = []
+    for pooled in loaded.pooled:
+        notes += [n for n in check_leakage(pooled, humans) if n not in notes]
     p = loaded.protocol
     for h in humans:
         if p.name == "crossval" and h in p.train_humans:
@@ -276,14 +299,26 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             "(drop env.obs_shape / env.obs_cell overrides)"
         )
     for owner, key, want in loaded.safety_grids():
+        pooled = owner is not loaded
+        hint = ("put first a checkpoint whose env has every view the pooled ensembles read (e.g. one trained "
+                "with env.fine_obs_*), or drop env.* overrides" if pooled else
+                "evaluate with the run's own env config (drop env.fine_obs_* overrides)")
         spec = env.observation_spec
         got = tuple(int(s) for s in spec[key].shape[-3:]) if key in spec.keys() else None
         if got != want:
             raise runs.CheckpointError(
-                f"checkpoint {owner.checkpoint}'s safety ensemble reads {key!r} grids of {list(want)} cells, the "
-                f"evaluation env gives {list(got) if got else 'none'}: evaluate with the run's own env config "
-                "(drop env.fine_obs_* overrides)"
+                f"{'pooled ' if pooled else ''}checkpoint {owner.checkpoint}'s safety ensemble reads {key!r} grids of "
+                f"{list(want)} cells, the evaluation env gives {list(got) if got else 'none'}: {hint}"
             )
+        if key in VIEW_KEYS:  # the same cells can cover another box: compare cell size and centre too
+            trained = _sim_config(owner.config)
+            diff = {k: (getattr(trained, k), getattr(env.config, k)) for k in VIEW_KEYS[key][1:]
+                    if getattr(trained, k) != getattr(env.config, k)}
+            if diff:
+                raise runs.CheckpointError(
+                    f"{'pooled ' if pooled else ''}checkpoint {owner.checkpoint}'s safety ensemble reads {key!r} with "
+                    f"other cells or centre than it was trained on (trained vs evaluation env: {diff}): {hint}"
+                )
 
 
 def _labels(source: str, protocol: str, policy: str, role: str, filt: bool, lmbda: float, margin: str,
