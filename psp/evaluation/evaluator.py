@@ -490,7 +490,7 @@ def write_results(result: EvaluationResult, out_dir: str | Path, title: str = "E
         key, (traj, instances) = next(iter(result.trajectories.items()))
         paths["mesh"] = figs.export_trajectory_mesh(traj, instances, 0, out / "mesh")
     paths["markdown"] = atomic.write_text(out / "results.md", results_markdown(result.summary, title,
-                                                                                    result.notes))
+                                                                                    result.notes, result.episodes))
     return paths
 
 

@@ -255,12 +255,38 @@ def tradeoff_markdown(summary: Sequence[Mapping]) -> str:
     return _table(header, body)
 
 
-def results_markdown(summary: Sequence[Mapping], title: str = "Evaluation", notes: Sequence[str] = ()) -> str:
-    """results.md: Table 2, the details table and, when there is a sweep, the trade-off table."""
+def pedicle_markdown(episodes: Sequence[Mapping]) -> str:
+    """Per pedicle (level x side) of every policy without and with the filter (no sweep rows):
+    episodes, safe (%), mean penetration (% GS) and the share of episodes that never entered
+    bone (penetration 0 mm). A policy that learnt one side shows here, not in the means."""
+    groups: dict[tuple, list[Mapping]] = {}
+    for r in episodes:
+        if r["role"] in ("without_filter", "with_filter", "reference"):
+            f = "with" if int(r["filter"] or 0) else "without"
+            groups.setdefault((_who(r), str(r["source"]), r["human"], f, r["level"], r["side"]), []).append(r)
+    header = ["protocol / policy", "human", "filter", "level", "side", "episodes", "safe (%)", "pen. (% GS)",
+              "no bone (%)"]
+    body = []
+    for key in sorted(groups):
+        rows = groups[key]
+        n = len(rows)
+        body.append([key[0], key[2], key[3], key[4], key[5], str(n),
+                     _fmt(100.0 * sum(int(r["safe"]) for r in rows) / n),
+                     _fmt(_mean([float(r["penetration_gs_pct"]) for r in rows])),
+                     _fmt(100.0 * sum(float(r["penetration_mm"]) <= 0.0 for r in rows) / n)])
+    return _table(header, body)
+
+
+def results_markdown(summary: Sequence[Mapping], title: str = "Evaluation", notes: Sequence[str] = (),
+                     episodes: Sequence[Mapping] = ()) -> str:
+    """results.md: Table 2, the details table, when there is a sweep the trade-off table, and
+    with ``episodes`` (the per-episode rows) the per-pedicle table."""
     parts = [f"# {title}\n"]
     parts += [f"{n}\n" for n in notes]
     parts += ["## Table 2 (paper layout)\n", table2_markdown(summary),
               "\n## Against the gold standard, breach grades, filter\n", details_markdown(summary)]
     if any(r["role"] == "sweep" for r in summary) or len(tradeoff_rows(summary)) > 1:
         parts += ["\n## Safety / penetration trade-off over lambda\n", tradeoff_markdown(summary)]
+    if episodes:
+        parts += ["\n## Per pedicle\n", pedicle_markdown(episodes)]
     return "\n".join(parts)

@@ -6,6 +6,7 @@ from psp.evaluation.metrics import GRADES
 from psp.evaluation.tables import (
     EPISODE_COLUMNS,
     SUMMARY_COLUMNS,
+    pedicle_markdown,
     read_csv,
     results_markdown,
     summarize,
@@ -98,3 +99,20 @@ def test_table_columns():
     assert row.startswith("| individual | Duke | 75.0 | 100.0 | 25.0 | 32.0 | 53.0 | 30.0 | 21.0 | 37.3 |")
     full = results_markdown(summarize(_rows()))
     assert "Table 2" in full and "angle to GS (rad)" in full and "E (%)" in full
+
+
+def test_per_pedicle_table_by_hand():
+    # _rows(): all at L3/left. Move the last two unfiltered episodes (safe 0 and 1; 20 and 0 % of the
+    # GS, penetration 10 and 0 mm) to L3/right, and add a sweep row, which the table leaves out.
+    rows = _rows()
+    rows[2]["side"] = rows[3]["side"] = "right"
+    rows.append(_ep(role="sweep", filter=1, lmbda=4.0, margin="0", safe=1, penetration_mm=1.0, penetration_gs_pct=2.0,
+                    damage_mm=0.0, grade="A", entry_distance_mm=1.0, breach_mm=0.0, episode_cost=0.0))
+    body = pedicle_markdown(rows).splitlines()[2:]
+    assert body == [
+        "| individual | Duke | with | L3 | left | 2 | 100.0 | 64.0 | 0.0 |",  # (60 + 68) / 2
+        "| individual | Duke | without | L3 | left | 2 | 100.0 | 90.0 | 0.0 |",  # (80 + 100) / 2
+        "| individual | Duke | without | L3 | right | 2 | 50.0 | 10.0 | 50.0 |",  # one of two never entered bone
+    ]
+    assert "## Per pedicle" in results_markdown(summarize(rows), episodes=rows)
+    assert "Per pedicle" not in results_markdown(summarize(rows))
