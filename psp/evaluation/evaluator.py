@@ -303,22 +303,19 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
         hint = ("put first a checkpoint whose env has every view the pooled ensembles read (e.g. one trained "
                 "with env.fine_obs_*), or drop env.* overrides" if pooled else
                 "evaluate with the run's own env config (drop env.fine_obs_* overrides)")
+        who = f"{'pooled ' if pooled else ''}checkpoint {owner.checkpoint}'s safety ensemble reads {key!r}"
         spec = env.observation_spec
         got = tuple(int(s) for s in spec[key].shape[-3:]) if key in spec.keys() else None
         if got != want:
-            raise runs.CheckpointError(
-                f"{'pooled ' if pooled else ''}checkpoint {owner.checkpoint}'s safety ensemble reads {key!r} grids of "
-                f"{list(want)} cells, the evaluation env gives {list(got) if got else 'none'}: {hint}"
-            )
+            raise runs.CheckpointError(f"{who} grids of {list(want)} cells, the evaluation env gives "
+                                       f"{list(got) if got else 'none'}: {hint}")
         if key in VIEW_KEYS:  # the same cells can cover another box: compare cell size and centre too
             trained = _sim_config(owner.config)
             diff = {k: (getattr(trained, k), getattr(env.config, k)) for k in VIEW_KEYS[key][1:]
                     if getattr(trained, k) != getattr(env.config, k)}
             if diff:
-                raise runs.CheckpointError(
-                    f"{'pooled ' if pooled else ''}checkpoint {owner.checkpoint}'s safety ensemble reads {key!r} with "
-                    f"other cells or centre than it was trained on (trained vs evaluation env: {diff}): {hint}"
-                )
+                raise runs.CheckpointError(f"{who} with other cells or centre than it was trained on (trained vs "
+                                           f"evaluation env: {diff}): {hint}")
 
 
 def _labels(source: str, protocol: str, policy: str, role: str, filt: bool, lmbda: float, margin: str,

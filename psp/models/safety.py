@@ -107,18 +107,23 @@ class SafetyEnsemble(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         pred = self.predict(obs)
-        # population std over the K heads (correction=0): the spread of the ensemble itself
-        mean = pred.mean(-1, keepdim=True)
-        std = pred.std(-1, correction=0, keepdim=True)
-        return pred, mean, std
+        return (pred, *head_stats(pred))
+
+
+def head_stats(pred: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """float[*B, K] head predictions -> (mean, std) float[*B, 1]: the population std over the K
+    heads (correction=0), the spread of the ensemble itself."""
+    return pred.mean(-1, keepdim=True), pred.std(-1, correction=0, keepdim=True)
+
+
+#: what a safety module writes (``make_safety_module``, ``PooledSafety``) and ``SafetyFilter`` reads
+SAFETY_KEYS = ["safety_pred", "safety_mean", "safety_std"]
 
 
 def make_safety_module(ensemble: SafetyEnsemble, obs_key: str = "observation") -> TensorDictModule:
     """TensorDict wrapper: reads ``obs_key``, writes "safety_pred" [*B, K], "safety_mean" and
     "safety_std" [*B, 1] (mm)."""
-    return TensorDictModule(
-        ensemble, in_keys=[obs_key], out_keys=["safety_pred", "safety_mean", "safety_std"]
-    )
+    return TensorDictModule(ensemble, in_keys=[obs_key], out_keys=list(SAFETY_KEYS))
 
 
 class PooledSafety(TensorDictModuleBase):
@@ -148,7 +153,7 @@ class PooledSafety(TensorDictModuleBase):
         self.ensembles = nn.ModuleList([e for e, _ in members])
         self.obs_keys = [str(k) for _, k in members]
         self.in_keys = list(dict.fromkeys(self.obs_keys))  # each grid once, in member order
-        self.out_keys = ["safety_pred", "safety_mean", "safety_std"]
+        self.out_keys = list(SAFETY_KEYS)
 
     @property
     def num_heads(self) -> int:
@@ -156,9 +161,8 @@ class PooledSafety(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         pred = torch.cat([e.predict(td.get(k)) for e, k in zip(self.ensembles, self.obs_keys, strict=True)], dim=-1)
-        td.set("safety_pred", pred)
-        td.set("safety_mean", pred.mean(-1, keepdim=True))
-        td.set("safety_std", pred.std(-1, correction=0, keepdim=True))
+        for key, value in zip(SAFETY_KEYS, (pred, *head_stats(pred)), strict=True):
+            td.set(key, value)
         return td
 
 
