@@ -47,7 +47,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from psp.sim.config import MOTION_SCALE
-from psp.sim.motion import BACKWARD, FORWARD, NO_MOVE, NUM_ACTIONS, REGION_SOFT
+from psp.sim.motion import BACKWARD, FORWARD, MIRROR_ACTION, NO_MOVE, NUM_ACTIONS, REGION_SOFT
 
 P = "privileged"
 GS_FOLLOWER_IN_KEYS: tuple = ((P, "tip"), (P, "rot"), (P, "gs_entry"), (P, "gs_exit"), (P, "gs_direction"),
@@ -110,12 +110,16 @@ class GSFollowerPolicy(TensorDictModuleBase):
         angle_tol: rad; an axis error below this is left alone even where a rotation step is
             finer (soft tissue's gamma step, 0.004 rad, is hardly above its per-step noise):
             0.004 rad moves the drill by 0.1 mm over +/- 27 mm of bone path.
+        mirrored: bool[I] per env instance, True where the env shows the mirror image
+            (``SimConfig.mirror_left``; ``env.sim.mirrored``): there the world action it picks
+            is sent as its mirror image (``MIRROR_ACTION``), read by "instance". None = no mirroring.
     """
 
     def __init__(self, motion_scale: Sequence[Sequence[float]] = MOTION_SCALE, deadband: float = 0.5,
                  depth_margin: float = 0.5, safe_margin_mm: float = 1.0, backoff_safe_mm: float = 0.5,
                  backoff_lateral_mm: float = 2.0, backoff_angle: float = 0.05, approach_mm: float = 6.0,
-                 fine_deadband: float = 0.35, angle_tol: float = 0.004, lookahead_mm: float = 20.0):
+                 fine_deadband: float = 0.35, angle_tol: float = 0.004, lookahead_mm: float = 20.0,
+                 mirrored: Sequence[bool] | None = None):
         super().__init__()
         table = torch.as_tensor([list(r) for r in motion_scale], dtype=torch.float32)
         if table.shape != (4, 5):
@@ -132,6 +136,12 @@ class GSFollowerPolicy(TensorDictModuleBase):
         self.angle_tol = float(angle_tol)
         self.lookahead_mm = float(lookahead_mm)
         self.in_keys = list(GS_FOLLOWER_IN_KEYS)
+        if mirrored is not None and any(bool(m) for m in mirrored):
+            self.register_buffer("mirrored", torch.as_tensor([bool(m) for m in mirrored], dtype=torch.bool))
+            self.register_buffer("mirror_action", torch.as_tensor(MIRROR_ACTION, dtype=torch.int64))
+            self.in_keys.append("instance")
+        else:
+            self.mirrored = None
         self.out_keys = ["action"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -205,6 +215,10 @@ class GSFollowerPolicy(TensorDictModuleBase):
         a = torch.where(trans_need, trans_act, a)
         a = torch.where(rot_need, rot_act, a)
         a = torch.where(off_in_soft | back, torch.full_like(a, BACKWARD), a)
+        if self.mirrored is not None:
+            # the rules work in the world's B; a mirrored env reads its action in the mirror image
+            inst = td.get("instance").reshape(-1).to(a.device)
+            a = torch.where(self.mirrored[inst], self.mirror_action[a], a)
         td.set("action", a.reshape(shape))
         return td
 
@@ -229,5 +243,6 @@ def make_policy(name: str, env=None, seed: int = 0, **kwargs) -> TensorDictModul
             if not getattr(env, "privileged", False):
                 raise ValueError("gs_follower reads the true pose and the GS: build the env with privileged=True")
             kwargs.setdefault("motion_scale", env.sim.config.motion_scale)
+            kwargs.setdefault("mirrored", env.sim.mirrored.tolist())
         return GSFollowerPolicy(**kwargs)
     raise ValueError(f"unknown scripted policy {name!r}; choose one of {POLICIES}")

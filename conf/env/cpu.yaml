@@ -43,6 +43,10 @@ obs_center: [48.0, 0.0, 0.0]
 fine_obs_shape: null
 fine_obs_cell: 2.0
 fine_obs_center: [-28.0, 0.0, 0.0]
+# canonical side (not in the SPEC; false = the SPEC): left-side targets are shown and steered as
+# their mirror image (x -> -x), so the policy and the safety ensemble learn one side's problem
+# (docs/simulator.md, "Canonical side")
+mirror_left: false
 surface_stride: 2          # every 2nd (x, z) column of U_cor: still ~4 points per 4 mm cell, 4x fewer to bin
 surface_noise_std: 1.0
 surface_noise_uniform: 2.0

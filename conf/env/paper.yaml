@@ -42,6 +42,10 @@ obs_center: [0.0, 0.0, 0.0]
 fine_obs_shape: null
 fine_obs_cell: 2.0
 fine_obs_center: [-28.0, 0.0, 0.0]
+# canonical side (not in the SPEC; false = the SPEC): left-side targets are shown and steered as
+# their mirror image (x -> -x), so the policy and the safety ensemble learn one side's problem
+# (docs/simulator.md, "Canonical side")
+mirror_left: false
 surface_stride: 1          # every column of U_cor
 surface_noise_std: 1.0
 surface_noise_uniform: 2.0

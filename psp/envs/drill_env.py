@@ -14,6 +14,9 @@ once in ``_make_specs``. Keys (N = num_envs; all per-env scalars carry a trailin
     observation_fine uint8[N, *fine_obs_shape]        the same points and drill in the finer box of
                      SimConfig.fine_obs_shape / fine_obs_cell / fine_obs_center (absent when off)
     action           int64[N] in 0..10                (psp.sim.motion: 0 forward ... 10 no move)
+                     With SimConfig.mirror_left, "observation", "observation_fine" and "action" of a
+                     left-side instance are those of its mirror image (docs/simulator.md, "Canonical
+                     side"); "privileged" stays the world's.
     reward           float[N, 1]                      r = w1 r_bone + w2 r_dam + w3 r_enter + w4 r_recover + r_align
     cost             float[N, 1] in {0, 1}            c_t = 1 - safe_t  (an observation key, see below)
     done, terminated, truncated   bool[N, 1]          terminated is always False (an unsafe state does

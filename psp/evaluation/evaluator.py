@@ -182,8 +182,10 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
 
 
 #: env keys that fix what an observation grid shows: an ensemble must read the view it trained on
-VIEW_KEYS = {"observation": ("obs_shape", "obs_cell", "obs_center"),
-             "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center")}
+#: (mirror_left: a left target's grid shows the mirror image, so a network trained on one kind
+#: would read the other's left views flipped)
+VIEW_KEYS = {"observation": ("obs_shape", "obs_cell", "obs_center", "mirror_left"),
+             "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "mirror_left")}
 #: env keys that define the heads' target l_safe (SPEC 5): pooled heads must regress the same one
 TARGET_KEYS = ("l_max", "tip_exit_fraction", "wall_breach", "wall_tolerance")
 
@@ -290,7 +292,8 @@ def make_eval_env(env_cfg: Any, instances: list, episodes: int, num_envs: int | 
 
 def check_env_grids(loaded: LoadedAgent, env) -> None:
     """Raise ``CheckpointError`` unless ``env`` gives the grids the checkpoint's networks read: the
-    actor's "observation" and the safety ensemble's ``safety.obs_key``."""
+    actor's "observation" and the safety ensemble's ``safety.obs_key``, each of the box and the
+    side convention (``VIEW_KEYS``) they were trained on."""
     shape = tuple(int(s) for s in env.observation_spec["observation"].shape[-3:])
     if shape != loaded.grid_shape:
         raise runs.CheckpointError(
@@ -298,6 +301,13 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
             "(drop env.obs_shape / env.obs_cell overrides)"
         )
+    trained = _sim_config(loaded.config)
+    diff = {k: (getattr(trained, k), getattr(env.config, k)) for k in VIEW_KEYS["observation"][1:]
+            if getattr(trained, k) != getattr(env.config, k)}
+    if diff:
+        raise runs.CheckpointError(f"checkpoint {loaded.checkpoint}'s policy reads 'observation' with other cells, "
+                                   f"centre or side convention than it was trained on (trained vs evaluation env: "
+                                   f"{diff}): evaluate with the run's own env config (drop env.* overrides)")
     for owner, key, want in loaded.safety_grids():
         pooled = owner is not loaded
         hint = ("put first a checkpoint whose env has every view the pooled ensembles read (e.g. one trained "

@@ -87,6 +87,12 @@ class SimConfig:
     fine_obs_shape: tuple[int, int, int] | None = None  # cells along e_x, e_y, e_z of B
     fine_obs_cell: float = 2.0  # cell edge, mm
     fine_obs_center: tuple[float, float, float] = (0.0, 0.0, 0.0)  # box centre in B (mm from the tip)
+    # canonical side (not in the SPEC; false = the SPEC's frames): drills on a left-side instance
+    # see and act in the mirror image of their world (x -> -x), so every target looks like a
+    # right-side one. With M = diag(-1, 1, 1) the mirrored pose of (p, R) is (M p, M R D),
+    # D = diag(1, -1, 1): the points' B coordinate q_y changes sign and the actions +/-y and
+    # +/-gamma swap (docs/simulator.md, "Canonical side"). Physics, reward and l_safe are unchanged.
+    mirror_left: bool = False
     surface_stride: int = 1  # keep every k-th (x, z) column of U_cor (1 = all)
     surface_noise_std: float = 1.0  # per-point Gaussian noise, mm (drawn once per episode)
     surface_noise_uniform: float = 2.0  # per-point uniform noise in [-u, u] mm

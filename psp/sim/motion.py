@@ -24,6 +24,11 @@ NUM_ACTIONS = 11
 FORWARD, BACKWARD, NO_MOVE = 0, 1, 10
 ACTION_NAMES: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z", "+beta", "-beta", "+gamma", "-gamma", "none")
 
+#: the action that does in the mirror image (x -> -x, B -> M B D with D = diag(1, -1, 1)) what
+#: action a does in the world: +/-y and +/-gamma swap (D flips e_y, and D Rz(g) D = Rz(-g)),
+#: forward, backward, +/-z and +/-beta (D Ry(b) D = Ry(b)) stay. An involution.
+MIRROR_ACTION: tuple[int, ...] = (0, 1, 3, 2, 4, 5, 6, 7, 9, 8, 10)
+
 REGION_AIR, REGION_SOFT, REGION_CORTICAL, REGION_CANCELLOUS = 0, 1, 2, 3
 REGION_NAMES: tuple[str, ...] = ("air", "soft", "cortical", "cancellous")
 # label -> region: air 0; free, preserve, no-go are soft tissue; cortical; cancellous.

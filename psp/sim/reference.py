@@ -87,6 +87,10 @@ class ReferenceSim:
         s = float(self.instances[0].grid.spacing)
         self.spacing = s
         cfg = self.config
+        if cfg.mirror_left:
+            # the reference is the SPEC's world only; mirroring is a relabelling checked against
+            # the batched simulator itself (tests/sim/test_mirror.py)
+            raise ValueError("the reference simulator has no mirror_left: compare with mirror_left=False")
         self.h = cfg.axial_step if cfg.axial_step is not None else cfg.axial_step_ratio * s
         self.march_step = march_step if march_step is not None else self.h / 4.0
         self.scale_tab = np.array(cfg.motion_scale, dtype=np.float64)

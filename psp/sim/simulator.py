@@ -42,6 +42,7 @@ from psp.sim.motion import (
     BACKWARD,
     FORWARD,
     LABEL_TO_REGION,
+    MIRROR_ACTION,
     action_table,
     apply_motion,
     draw_unit_noise,
@@ -227,9 +228,12 @@ class Simulator:
                                      dtype=torch.float32)
         self._midline = torch.tensor([inst.midline_x for inst in self.instances], dtype=torch.float32)
         self._side = torch.tensor([inst.side_sign for inst in self.instances], dtype=torch.float32)
+        #: bool[I]: instances whose drills see and act in the mirror image (SimConfig.mirror_left)
+        self.mirrored = (self._side > 0) & bool(cfg.mirror_left)
 
         # --- constant tables ---
         self._actions = action_table()
+        self._mirror_action = torch.tensor(MIRROR_ACTION, dtype=torch.int64)
         self._scale_tab = torch.tensor(cfg.motion_scale, dtype=torch.float32)
         self._noise_tab = torch.tensor(cfg.motion_noise, dtype=torch.float32)
         self._region_of_label = torch.tensor(LABEL_TO_REGION, dtype=torch.int64)
@@ -251,7 +255,8 @@ class Simulator:
 
     # ------------------------------------------------------------------ plumbing
     _TENSORS = ("_ordinal", "_center", "_grid_shape", "_grid_origin", "_skin", "_skin_offset", "_surface",
-                "_grid_of", "_diameter", "_entry", "_gs_dir", "_gs_skin", "_midline", "_side", "_actions", "_scale_tab",
+                "_grid_of", "_diameter", "_entry", "_gs_dir", "_gs_skin", "_midline", "_side", "mirrored", "_actions",
+                "_mirror_action", "_scale_tab",
                 "_noise_tab", "_region_of_label", "_weights", "_class_of", "_class_c")
 
     def to(self, device: torch.device | str) -> Simulator:
@@ -604,7 +609,9 @@ class Simulator:
 
         Args:
             state: current state (its damage record is updated in place).
-            action: int64[N] in 0..10 (not checked here: the env validates).
+            action: int64[N] in 0..10 (not checked here: the env validates). On a mirrored
+                instance (``SimConfig.mirror_left``) it is the action in the mirror image:
+                ``MIRROR_ACTION[action]`` moves the drill.
             generator: source of the motion noise.
             unit_noise: float[N, 5] pre-drawn g + u (see ``motion.draw_unit_noise``); zeros turn
                 the noise off; None draws it from ``generator``.
@@ -619,6 +626,9 @@ class Simulator:
         """
         n, dev = state.batch_size, self.device
         action = action.to(dev, torch.int64).reshape(n)
+        if self.config.mirror_left:
+            # the mirror image's action -> the world's (the noise is symmetric: drawn as usual)
+            action = torch.where(self.mirrored[state.instance], self._mirror_action[action], action)
         if unit_noise is None:
             unit_noise = draw_unit_noise(n, generator, device=dev)
         delta = motion_delta(action, state.region, unit_noise, self._scale_tab, self._noise_tab, self._actions)
@@ -662,7 +672,7 @@ class Simulator:
         }
         if self.cells is not None:
             # one transform of the points into B for both views
-            q = drill_frame(st.surface, st.tip, st.rot) if self.fine_cells is not None else None
+            q = self.points_in_drill_frame(st)
             out["observation"] = self.observe(st, q=q)
             if self.fine_cells is not None:
                 out[FINE_OBS_KEY] = self.observe(st, fine=True, q=q)
@@ -671,13 +681,24 @@ class Simulator:
     def observe(self, state: SimState, fine: bool = False, q: torch.Tensor | None = None) -> torch.Tensor:
         """uint8[N, X, Y, Z] observation of the current poses (SPEC 7); ``fine``: the fine view's
         uint8[N, *fine_obs_shape] of the same points and drill (``SimConfig.fine_obs_shape``).
-        ``q``: the state's points already in B (``drill_frame``), shared between the views."""
+        ``q``: the state's points already in B (``points_in_drill_frame``), shared between the views."""
         cells = self.fine_cells if fine else self.cells
         if cells is None:
             what = "the fine view is off (SimConfig.fine_obs_shape = None)" if fine else \
                 "the observation is switched off (SimConfig.observation = False)"
             raise RuntimeError(what)
+        if q is None:
+            q = self.points_in_drill_frame(state)
         return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells, q=q)
+
+    def points_in_drill_frame(self, state: SimState) -> torch.Tensor:
+        """float[N, M, 3]: the episode's surface points in B, q = R^T (p - tip); on a mirrored
+        instance in the mirror image's B, where q_y changes sign (M p - M tip seen from M R D)."""
+        q = drill_frame(state.surface, state.tip, state.rot)
+        if self.config.mirror_left:
+            sign = 1.0 - 2.0 * self.mirrored[state.instance].to(q.dtype)  # -1 mirrored, +1 else
+            q = torch.cat([q[..., :1], q[..., 1:2] * sign[:, None, None], q[..., 2:]], dim=-1)
+        return q
 
 
 __all__ = ["Simulator", "SimConfig", "InstanceSampler", "SimState", "OUTPUT_KEYS"]

@@ -112,6 +112,11 @@ def test_bad_input(run, tmp_path):
     loaded = ev.load_agent(ev.find_checkpoint(run))
     with pytest.raises(runs.CheckpointError, match=r"expects observation grids of \[16, 16, 8\]"):
         ev.evaluate_agent(loaded, episodes=2, env_overrides={"obs_shape": [8, 8, 8]})
+    # the same cells over another box or the other side convention: the policy would misread them
+    with pytest.raises(runs.CheckpointError, match=r"policy reads 'observation' .*'mirror_left': \(False, True\)"):
+        ev.evaluate_agent(loaded, episodes=2, env_overrides={"mirror_left": True})
+    with pytest.raises(runs.CheckpointError, match=r"policy reads 'observation' .*'obs_center'"):
+        ev.evaluate_agent(loaded, episodes=2, env_overrides={"obs_center": [0.0, 0.0, 0.0]})
     state = runs.load_checkpoint(run)
     state["modules"] = {k: v for k, v in state["modules"].items() if "ensemble" not in k}
     runs.save_checkpoint(tmp_path, "last", state)

@@ -63,6 +63,9 @@ def test_pooled_ensembles_read_the_views_they_trained_on(runs_dir):
     # the same cells over another box: cell size and centre are checked too
     with pytest.raises(runs.CheckpointError, match=rf"pooled checkpoint {fine_dir}'s .*'fine_obs_cell': \(8.0, 4.0\)"):
         ev.evaluate_agent(pooled, episodes=2, num_envs=2, filter_mode="with", env_overrides={"fine_obs_cell": 4.0})
+    mirrored = _load(runs_dir, "fine_mirrored", 7, **{**FINE, "env": {**FINE_VIEW, "mirror_left": True}})
+    with pytest.raises(runs.CheckpointError, match=r"pooled checkpoint \S*fine_mirrored\S* .*'mirror_left': \(True, False\)"):
+        ev.evaluate_agent(ev.pool_ensembles(fine, [mirrored]), episodes=2, num_envs=2, filter_mode="with")
     other_box = _load(runs_dir, "fine_ahead", 3, **{**FINE, "env": {**FINE_VIEW, "fine_obs_center": [0.0, 0.0, 0.0]}})
     with pytest.raises(runs.CheckpointError, match="fine_obs_center"):
         ev.evaluate_agent(ev.pool_ensembles(fine, [other_box]), episodes=2, num_envs=2, filter_mode="with")
