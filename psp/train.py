@@ -410,6 +410,9 @@ class Trainer:
         self.best: float | None = None
         self.tracker = EpisodeTracker(n_env)
         self.gs_penetration = self._gs_table(self.instances)
+        #: bool[I] left-side instances: penetration is logged per side too, because a policy can learn
+        #: one side only and still look half-good in the mean (experiments/individual_duke_cpu/RESULTS.md)
+        self.is_left = torch.tensor([getattr(i, "side", None) == "left" for i in self.instances], dtype=torch.bool)
         self.start_align = 0.0
         self.apply_curriculum()
 
@@ -673,8 +676,13 @@ class Trainer:
             if "penetration_mm" in eps:
                 m["train/safe_penetration_mm"] = float((eps["penetration_mm"] * eps["safe"]).mean())
             if self.gs_penetration is not None and "instance" in eps and "penetration_mm" in eps:
-                gs = self.gs_penetration[eps["instance"].long()].clamp_min(1e-6)
-                m["train/penetration_gs_pct"] = 100.0 * float((eps["penetration_mm"] / gs).mean())
+                inst = eps["instance"].long()
+                pct = 100.0 * eps["penetration_mm"] / self.gs_penetration[inst].clamp_min(1e-6)
+                m["train/penetration_gs_pct"] = float(pct.mean())
+                left = self.is_left[inst.cpu()].to(pct.device)
+                for side, sel in (("left", left), ("right", ~left)):
+                    if bool(sel.any()):
+                        m[f"train/penetration_gs_pct_{side}"] = float(pct[sel].mean())
         r_align = _get(data, "r_align")
         if r_align is not None:  # per-step mean of the approach shaping (0 when off), not the final step's
             m["train/r_align"] = float(r_align.float().mean())

@@ -152,6 +152,15 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
     assert metrics["train/start_align"][1] == pytest.approx([1.0, 0.5, 0.0, 0.0])
     assert "train/r_align" in metrics  # the approach shaping's per-step mean
     assert "train/angle_rad" in metrics  # the final axis's angle to the GS
+    # per side: the mean over all episodes is a mix of the two sides' means, so it lies between them
+    both = metrics["train/penetration_gs_pct"]
+    sides = [dict(zip(*metrics[f"train/penetration_gs_pct_{s}"], strict=True)) for s in ("left", "right")]
+    compared = [step for step in both[0] if step in sides[0] and step in sides[1]]
+    assert compared
+    for step, value in zip(*both, strict=True):
+        if step in compared:
+            lo, hi = sorted((sides[0][step], sides[1][step]))
+            assert lo - 1e-6 <= value <= hi + 1e-6
     result = json.loads((run_dir / "eval.json").read_text())
     for policy in ("without_filter", "with_filter"):
         for k in ("safe_rate", "penetration_mm", "damage_mm"):
