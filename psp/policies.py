@@ -218,7 +218,7 @@ class GSFollowerPolicy(TensorDictModuleBase):
         if self.mirrored is not None:
             # the rules work in the world's B; a mirrored env reads its action in the mirror image
             inst = td.get("instance").reshape(-1).to(a.device)
-            a = torch.where(self.mirrored[inst], self.mirror_action[a], a)
+            a = torch.where(self.mirrored.to(a.device)[inst], self.mirror_action.to(a.device)[a], a)
         td.set("action", a.reshape(shape))
         return td
 

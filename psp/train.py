@@ -175,6 +175,27 @@ def _axis_angle(td: TensorDictBase) -> torch.Tensor | None:
     return None if rot is None or gs is None else angle_to_gs(rot, gs)
 
 
+def penetration_gs_pct(pen: torch.Tensor, instance: torch.Tensor, gs: torch.Tensor,
+                       is_left: torch.Tensor) -> dict[str, float]:
+    """Final penetration as % of the GS ideal: the mean over episodes, and over each side's.
+
+    Args:
+        pen: float[E] final penetration b_T (mm) of E episodes.  instance: int[E] their instances.
+        gs: float[I] ideal GS penetration (mm) per instance.  is_left: bool[I] left-side instances.
+    Returns:
+        {"train/penetration_gs_pct": mean of 100 b_T / gs, "train/penetration_gs_pct_left": the
+        same over left episodes, "..._right": over the others}; a side without episodes is left out.
+    """
+    inst = instance.reshape(-1).long().cpu()
+    pct = 100.0 * pen.reshape(-1).float().cpu() / gs.cpu()[inst].clamp_min(1e-6)
+    out = {"train/penetration_gs_pct": float(pct.mean())}
+    left = is_left.cpu()[inst]
+    for side, sel in (("left", left), ("right", ~left)):
+        if bool(sel.any()):
+            out[f"train/penetration_gs_pct_{side}"] = float(pct[sel].mean())
+    return out
+
+
 class EpisodeTracker:
     """Per-env running sums over consecutive batches; reports episodes that finish.
 
@@ -676,13 +697,7 @@ class Trainer:
             if "penetration_mm" in eps:
                 m["train/safe_penetration_mm"] = float((eps["penetration_mm"] * eps["safe"]).mean())
             if self.gs_penetration is not None and "instance" in eps and "penetration_mm" in eps:
-                inst = eps["instance"].long()
-                pct = 100.0 * eps["penetration_mm"] / self.gs_penetration[inst].clamp_min(1e-6)
-                m["train/penetration_gs_pct"] = float(pct.mean())
-                left = self.is_left[inst.cpu()].to(pct.device)
-                for side, sel in (("left", left), ("right", ~left)):
-                    if bool(sel.any()):
-                        m[f"train/penetration_gs_pct_{side}"] = float(pct[sel].mean())
+                m.update(penetration_gs_pct(eps["penetration_mm"], eps["instance"], self.gs_penetration, self.is_left))
         r_align = _get(data, "r_align")
         if r_align is not None:  # per-step mean of the approach shaping (0 when off), not the final step's
             m["train/r_align"] = float(r_align.float().mean())

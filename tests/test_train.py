@@ -152,15 +152,7 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
     assert metrics["train/start_align"][1] == pytest.approx([1.0, 0.5, 0.0, 0.0])
     assert "train/r_align" in metrics  # the approach shaping's per-step mean
     assert "train/angle_rad" in metrics  # the final axis's angle to the GS
-    # per side: the mean over all episodes is a mix of the two sides' means, so it lies between them
-    both = metrics["train/penetration_gs_pct"]
-    sides = [dict(zip(*metrics[f"train/penetration_gs_pct_{s}"], strict=True)) for s in ("left", "right")]
-    compared = [step for step in both[0] if step in sides[0] and step in sides[1]]
-    assert compared
-    for step, value in zip(*both, strict=True):
-        if step in compared:
-            lo, hi = sorted((sides[0][step], sides[1][step]))
-            assert lo - 1e-6 <= value <= hi + 1e-6
+    assert "train/penetration_gs_pct_left" in metrics and "train/penetration_gs_pct_right" in metrics
     result = json.loads((run_dir / "eval.json").read_text())
     for policy in ("without_filter", "with_filter"):
         for k in ("safe_rate", "penetration_mm", "damage_mm"):
@@ -352,6 +344,19 @@ def test_learns_to_drill_safely_on_an_easy_variant(tmp_path, monkeypatch):
           f"{initial['safe_penetration_mm']:.1f} mm, trained {result['safe_penetration_mm']:.1f} mm (GS {gs:.1f})")
     assert random_["penetration_mm"] < 1.0
     assert result["safe_penetration_mm"] > max(0.25 * gs, initial["safe_penetration_mm"] + 10.0)
+
+
+def test_penetration_per_side_by_hand():
+    from psp.train import penetration_gs_pct
+
+    # instance 0 (left, GS 40 mm), instance 1 (right, GS 50 mm); episodes 20 and 40 mm on 0, 25 mm on 1:
+    # 50 %, 100 %, 50 % of the GS -> all 66.67 %, left 75 %, right 50 %
+    gs, is_left = torch.tensor([40.0, 50.0]), torch.tensor([True, False])
+    m = penetration_gs_pct(torch.tensor([20.0, 40.0, 25.0]), torch.tensor([0, 0, 1]), gs, is_left)
+    assert m == pytest.approx({"train/penetration_gs_pct": 200.0 / 3, "train/penetration_gs_pct_left": 75.0,
+                               "train/penetration_gs_pct_right": 50.0})
+    only_right = penetration_gs_pct(torch.tensor([25.0]), torch.tensor([1]), gs, is_left)
+    assert only_right == pytest.approx({"train/penetration_gs_pct": 50.0, "train/penetration_gs_pct_right": 50.0})
 
 
 def test_take_rows_is_advanced_indexing():

@@ -18,6 +18,8 @@ from episodes import evaluate_episodes, unsafe_per_episode
 from psp.evaluation.metrics import angle_to_gs
 from psp.sim.motion import ACTION_NAMES, REGION_NAMES
 
+# with env.mirror_left a left drill's +y / +gamma are the world's -y / -gamma (docs/simulator.md)
+
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint")
 ap.add_argument("--episodes", type=int, default=100)

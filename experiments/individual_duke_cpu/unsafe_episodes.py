@@ -27,7 +27,7 @@ args = ap.parse_args()
 safety = {"margin_mode": args.margin_mode, "margin": args.margin, "side_guard": True if args.side_guard else None,
           "lmbda": args.lmbda}
 L, inst, ro = evaluate_episodes(args.checkpoint, args.episodes, args.seed, safety)
-names = ACTION_NAMES
+names = ACTION_NAMES  # with env.mirror_left a left drill's +y/+gamma is the world's -y/-gamma
 cost = ro["next", "cost"][..., 0]          # [N, T]
 lsafe = ro["safe_distance"][..., 0]        # before the action
 m, s = ro["safety_mean"][..., 0], ro["safety_std"][..., 0]

@@ -9,7 +9,8 @@ A ``gymnasium.vector.VectorEnv`` over a ``DrillEnv`` (which holds the simulator)
 step for all N envs per ``step``; NumPy arrays out.
 
 - observation: uint8[N, X, Y, Z] (``single_observation_space`` = Box(0, 2, (X, Y, Z), uint8));
-  action: int[N] in 0..10 (``single_action_space`` = Discrete(11)).
+  action: int[N] in 0..10 (``single_action_space`` = Discrete(11)). With ``mirror_left`` both are the
+  mirror image's on left-side instances (docs/simulator.md, "Canonical side").
 - reward float32[N]; terminated bool[N] (always False: an unsafe state does not end an
   episode); truncated bool[N] (step >= horizon).
 - info: "cost" float32[N], and ``INFO_KEYS`` ("safe_distance", "penetration_mm", "damage_mm",

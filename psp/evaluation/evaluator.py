@@ -324,7 +324,7 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             diff = {k: (getattr(trained, k), getattr(env.config, k)) for k in VIEW_KEYS[key][1:]
                     if getattr(trained, k) != getattr(env.config, k)}
             if diff:
-                raise runs.CheckpointError(f"{who} with other cells or centre than it was trained on (trained vs "
+                raise runs.CheckpointError(f"{who} with other cells, centre or side convention than it was trained on (trained vs "
                                            f"evaluation env: {diff}): {hint}")
 
 

@@ -154,6 +154,8 @@ class SimConfig:
                                   optional=True)
         if self.fine_obs_shape is not None and not self.observation:
             problems.append("fine_obs_shape needs observation=true (the fine view is a second observation)")
+        if not isinstance(self.mirror_left, bool):
+            problems.append(f"mirror_left must be true or false, got {self.mirror_left!r}")
         if self.surface_stride < 1:
             problems.append(f"surface_stride must be >= 1, got {self.surface_stride}")
         for name in ("surface_noise_std", "surface_noise_uniform", "surface_rigid_std"):

@@ -697,7 +697,7 @@ class Simulator:
         q = drill_frame(state.surface, state.tip, state.rot)
         if self.config.mirror_left:
             sign = 1.0 - 2.0 * self.mirrored[state.instance].to(q.dtype)  # -1 mirrored, +1 else
-            q = torch.cat([q[..., :1], q[..., 1:2] * sign[:, None, None], q[..., 2:]], dim=-1)
+            q[..., 1].mul_(sign[:, None])  # q is bmm's fresh output: in place saves a copy of the points
         return q
 
 

@@ -90,7 +90,8 @@ def test_mirrored_left_drill_sees_and_moves_as_the_right_one(pair):
         s_r, o_r = sim.step(s_r, a, g)
         torch.testing.assert_close(s_r.tip, s_l.tip @ M, atol=1e-4, rtol=0)
         torch.testing.assert_close(s_r.rot, M @ s_l.rot @ D, atol=1e-5, rtol=0)
-        # cells hit by a point exactly on a cell face may differ by float rounding: allow 1 in 10,000
+        # a point exactly on a cell face could land on either side after rounding: allow 1 cell in 10,000
+        # (in practice none differs)
         assert (o_l["observation"] != o_r["observation"]).float().mean() < 1e-4
         for k in diff:
             diff[k].append((o_l[k].float() - o_r[k].float()).abs())
@@ -143,12 +144,19 @@ def test_mirrored_env_keeps_its_specs_and_the_gs_follower_still_drills_the_left_
             check_env_specs(DrillEnv(pair, num_envs=4, seed=9, horizon=80, mirror_left=True, **VIEW))
         # motion noise on: the follower waits for it to dither the lateral error below its deadband
         env = DrillEnv(pair, num_envs=4, seed=2, horizon=80, mirror_left=mirror, **VIEW)
-        data = env.rollout(80, make_policy("gs_follower", env), break_when_any_done=False)
+        policy = make_policy("gs_follower", env)
+        assert env.sim.mirrored.tolist() == [mirror, False] and (policy.mirrored is not None) == mirror
+        data = env.rollout(80, policy, break_when_any_done=False)
         nxt = data["next"]
-        results[mirror] = (nxt["penetration_mm"][:, -1, 0], nxt["cost"].amax().item(), data["instance"][:, 0, 0])
-    pen0, cost0, inst0 = results[False]
-    pen1, cost1, inst1 = results[True]
-    assert torch.equal(inst0, inst1) and (inst0 == 0).any()  # both sides drawn, the same ones
+        results[mirror] = (nxt["penetration_mm"][:, -1, 0], nxt["cost"].amax().item(), data["instance"][:, 0, 0],
+                           data["action"])
+    pen0, cost0, inst0, act0 = results[False]
+    pen1, cost1, inst1, act1 = results[True]
+    assert torch.equal(inst0, inst1) and (inst0 == 0).any() and (inst0 == 1).any()  # both sides, the same ones
+    # the mirrored env got the mirror image's actions on the left drills, the world's on the right ones
+    left = inst0 == 0
+    assert torch.equal(act1[left], torch.tensor(MIRROR_ACTION)[act0[left]]) and not torch.equal(act1[left], act0[left])
+    assert torch.equal(act1[~left], act0[~left])
     assert cost0 == 0 and cost1 == 0
     # the same world actions (the noise is drawn alike, not mirrored), so the same drilling
     torch.testing.assert_close(pen1, pen0)
@@ -158,3 +166,8 @@ def test_mirrored_env_keeps_its_specs_and_the_gs_follower_still_drills_the_left_
 def test_reference_refuses_the_mirror(pair):
     with pytest.raises(ValueError, match="mirror_left"):
         ReferenceSim(pair, SimConfig(mirror_left=True))
+
+
+def test_mirror_left_must_be_a_bool():
+    with pytest.raises(ValueError, match="mirror_left must be true or false, got 'false'"):
+        SimConfig(mirror_left="false")
