@@ -14,6 +14,11 @@ env:
   # Duke run reached 50 % of GS penetration at 0.37 M frames, without it 17 %; 30 per rad
   # together with gamma 0.995 below lifts the policy from 82 to 93-96 % of the GS: "Alignment").
   approach_shaping: [0.2, 30.0]
+  # left targets shown and steered as their mirror image (docs/simulator.md, "Canonical side"):
+  # without it two of three runs of the recipe learnt the right pedicles only (55-60 % of the GS);
+  # with it both seeds tried reached 96 % by 1.5 M frames (experiments/individual_duke_cpu/RESULTS.md,
+  # "One side's problem"). Set false for the SPEC's frames.
+  mirror_left: true
 algo:
   # a longer discount: the drill can turn only in air, and at gamma 0.99 the steps that turning
   # costs (each delays all later bone reward) outweighed what alignment paid (docs/training.md)
