@@ -574,6 +574,18 @@ class Trainer:
             part = {k[len(prefix):]: v for k, v in state["modules"].items() if k.startswith(prefix)}
             runs.load_module_state(mods[name], part, f"{source} ({name})")
         log.info("actor and critic initialised from %s (%d frames there)", source, int(state.get("frames", 0)))
+        # the weights read the grid as their run showed it: say so when this run shows it otherwise
+        # (a warning, not a refusal: fine-tuning a policy on another view or side convention can be the point)
+        from psp.envs.factory import split_env_config
+        from psp.sim.config import SimConfig
+
+        theirs, ours = (SimConfig(**split_env_config(env)[0]) for env in (
+            dict((state.get("config") or {}).get("env") or {}), OmegaConf.to_container(self.cfg.env, resolve=True)))
+        diff = {k: (getattr(theirs, k), getattr(ours, k)) for k in ("obs_shape", "obs_cell", "obs_center", "mirror_left")
+                if getattr(theirs, k) != getattr(ours, k)}
+        if diff:
+            log.warning("init_from %s: its policy was trained on another view or side convention than this run's env "
+                        "(theirs vs this run's: %s); it starts from weights that read the grid otherwise", source, diff)
 
     def save(self, metrics: dict[str, float]) -> None:
         runs.save_checkpoint(self.run_dir, "last", self.state())
