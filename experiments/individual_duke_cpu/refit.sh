@@ -5,6 +5,8 @@
 # batch up to 5 mm / 0.15 rad off the GS with the tip 5 mm before to 25 mm past the entry, 4 passes
 # per batch, the forward-step filter + 0.5 mm. VIEW: "back" (the ensemble reads a second 4 mm view
 # centred 16 mm ahead of the tip) or "coarse" (the actor's view). Writes runs/NAME.
+# +experiment=individual sets env.mirror_left=true since the eighth session: for a policy trained
+# without it (scratch7, align30B, ...) pass env.mirror_left=false (init_from warns otherwise).
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MPLBACKEND=Agg WANDB_MODE=offline PSP_EXAMPLE_DATA=${PSP_EXAMPLE_DATA:-}
 POLICY=$1; NAME=$2; VIEW=$3; shift 3
