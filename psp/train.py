@@ -433,7 +433,7 @@ class Trainer:
         self.gs_penetration = self._gs_table(self.instances)
         #: bool[I] left-side instances: penetration is logged per side too, because a policy can learn
         #: one side only and still look half-good in the mean (experiments/individual_duke_cpu/RESULTS.md)
-        self.is_left = torch.tensor([getattr(i, "side", None) == "left" for i in self.instances], dtype=torch.bool)
+        self.is_left = torch.tensor([i.side == "left" for i in self.instances], dtype=torch.bool)
         self.start_align = 0.0
         self.apply_curriculum()
 
@@ -576,13 +576,11 @@ class Trainer:
         log.info("actor and critic initialised from %s (%d frames there)", source, int(state.get("frames", 0)))
         # the weights read the grid as their run showed it: say so when this run shows it otherwise
         # (a warning, not a refusal: fine-tuning a policy on another view or side convention can be the point)
-        from psp.envs.factory import split_env_config
-        from psp.sim.config import SimConfig
+        from psp.envs.factory import sim_config
+        from psp.sim.config import VIEW_KEYS
 
-        theirs, ours = (SimConfig(**split_env_config(env)[0]) for env in (
-            dict((state.get("config") or {}).get("env") or {}), OmegaConf.to_container(self.cfg.env, resolve=True)))
-        diff = {k: (getattr(theirs, k), getattr(ours, k)) for k in ("obs_shape", "obs_cell", "obs_center", "mirror_left")
-                if getattr(theirs, k) != getattr(ours, k)}
+        theirs = sim_config((state.get("config") or {}).get("env"))
+        diff = theirs.differences(sim_config(self.cfg.env), VIEW_KEYS["observation"])
         if diff:
             log.warning("init_from %s: its policy was trained on another view or side convention than this run's env "
                         "(theirs vs this run's: %s); it starts from weights that read the grid otherwise", source, diff)

@@ -67,6 +67,12 @@ def split_env_config(env_cfg: Mapping | None) -> tuple[dict, dict]:
     return sim, env
 
 
+def sim_config(env_cfg: Mapping | None) -> SimConfig:
+    """The ``SimConfig`` of an env config node (a run's ``env`` section; defaults filled in, types
+    normalised); the env adapter's keys are dropped."""
+    return SimConfig(**split_env_config(env_cfg)[0])
+
+
 def build_sampler(spec: Any, instances: Sequence[Instance], augment: bool = False,
                   augment_scale: Sequence[float] = DEFAULT_AUGMENT_SCALE) -> InstanceSampler:
     """The ``InstanceSampler`` of an env config's ``sampler`` entry (see the module docstring).

@@ -45,6 +45,7 @@ from psp.evaluation.tables import (
     summarize,
     to_csv,
 )
+from psp.sim.config import VIEW_KEYS
 
 log = logging.getLogger("psp.evaluate")
 
@@ -181,22 +182,15 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
                        agent=agent, grid_shape=grid_shape, frames=int(state["frames"]), safety_grid_shape=safety_shape)
 
 
-#: env keys that fix what an observation grid shows: an ensemble must read the view it trained on
-#: (mirror_left: a left target's grid shows the mirror image, so a network trained on one kind
-#: would read the other's left views flipped)
-VIEW_KEYS = {"observation": ("obs_shape", "obs_cell", "obs_center", "mirror_left"),
-             "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "mirror_left")}
 #: env keys that define the heads' target l_safe (SPEC 5): pooled heads must regress the same one
 TARGET_KEYS = ("l_max", "tip_exit_fraction", "wall_breach", "wall_tolerance")
 
 
 def _sim_config(cfg: DictConfig):
-    """The ``SimConfig`` a training config's env section gives (defaults filled in, types normalised)."""
-    from psp.envs.factory import split_env_config
-    from psp.sim.config import SimConfig
+    """The ``SimConfig`` a training config's env section gives (``psp.envs.factory.sim_config``)."""
+    from psp.envs.factory import sim_config
 
-    return SimConfig(**split_env_config(OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None
-                                        else {})[0])
+    return sim_config(cfg.env)
 
 
 def pool_ensembles(loaded: LoadedAgent, others: Sequence[LoadedAgent]) -> LoadedAgent:
@@ -224,12 +218,11 @@ def pool_ensembles(loaded: LoadedAgent, others: Sequence[LoadedAgent]) -> Loaded
     if twice:
         raise runs.CheckpointError(f"checkpoint(s) {twice} given twice: pooling an ensemble with itself only "
                                    "repeats its heads (the mean and spread stay the same)")
-    target = {k: getattr(_sim_config(loaded.config), k) for k in TARGET_KEYS}
+    target = _sim_config(loaded.config)
     device = next(loaded.agent.ensemble.parameters()).device
     for other in others:
-        theirs = {k: getattr(_sim_config(other.config), k) for k in TARGET_KEYS}
-        if theirs != target:
-            diff = {k: (target[k], theirs[k]) for k in TARGET_KEYS if theirs[k] != target[k]}
+        diff = target.differences(_sim_config(other.config), TARGET_KEYS)
+        if diff:
             raise runs.CheckpointError(
                 f"cannot pool the ensemble of {other.checkpoint} into {loaded.checkpoint}'s filter: its heads regress "
                 f"another l_safe (env keys, first vs pooled: {diff}); pool ensembles trained with the same env.l_max, "
@@ -301,9 +294,7 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
             "(drop env.obs_shape / env.obs_cell overrides)"
         )
-    trained = _sim_config(loaded.config)
-    diff = {k: (getattr(trained, k), getattr(env.config, k)) for k in VIEW_KEYS["observation"][1:]
-            if getattr(trained, k) != getattr(env.config, k)}
+    diff = _sim_config(loaded.config).differences(env.config, VIEW_KEYS["observation"][1:])
     if diff:
         raise runs.CheckpointError(f"checkpoint {loaded.checkpoint}'s policy reads 'observation' with other cells, "
                                    f"centre or side convention than it was trained on (trained vs evaluation env: "
@@ -320,9 +311,7 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             raise runs.CheckpointError(f"{who} grids of {list(want)} cells, the evaluation env gives "
                                        f"{list(got) if got else 'none'}: {hint}")
         if key in VIEW_KEYS:  # the same cells can cover another box: compare cell size and centre too
-            trained = _sim_config(owner.config)
-            diff = {k: (getattr(trained, k), getattr(env.config, k)) for k in VIEW_KEYS[key][1:]
-                    if getattr(trained, k) != getattr(env.config, k)}
+            diff = _sim_config(owner.config).differences(env.config, VIEW_KEYS[key][1:])
             if diff:
                 raise runs.CheckpointError(f"{who} with other cells, centre or side convention than it was trained on (trained vs "
                                            f"evaluation env: {diff}): {hint}")

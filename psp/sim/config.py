@@ -29,6 +29,14 @@ MOTION_NOISE: tuple[tuple[float, ...], ...] = (
 
 KERNELS = ("auto", "native", "torch")
 
+#: per observation grid key, the fields that fix what it shows: a network must read the view it
+#: was trained on (mirror_left: a left target's grid shows its mirror image). Compare two configs
+#: with ``SimConfig.differences``; the key names are psp.sim.observation's.
+VIEW_KEYS: dict[str, tuple[str, ...]] = {
+    "observation": ("obs_shape", "obs_cell", "obs_center", "mirror_left"),
+    "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "mirror_left"),
+}
+
 
 def _table(rows: Sequence[Sequence[float]]) -> list[list[float]]:
     return [list(r) for r in rows]
@@ -184,6 +192,10 @@ class SimConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def differences(self, other: SimConfig, keys: Sequence[str]) -> dict[str, tuple]:
+        """{key: (self's value, other's)} for the ``keys`` where the two configs differ."""
+        return {k: (getattr(self, k), getattr(other, k)) for k in keys if getattr(self, k) != getattr(other, k)}
 
     @classmethod
     def keys(cls) -> list[str]:
