@@ -101,6 +101,9 @@ class SafetyConfig:
     # expectile of l_safe the heads regress: 0.5 = the mean (MSE, the SPEC's); below 0.5 over-prediction
     # costs more than under-prediction, 2(1 - tau) vs 2 tau: a conservative filter (docs/training.md)
     expectile: float = 0.5
+    # quantile of l_safe the heads regress instead (pinball loss), or null for the squared loss; one of
+    # expectile != 0.5 and quantile, not both (psp/objectives/safety.py, docs/training.md)
+    quantile: float | None = None
     lmbda: float = 1.0  # filter: intervene where mean - lmbda * std < margin
     margin: float = 0.0  # filter margin in mm (0 = paper); forward_step mode: a buffer added to the step
     margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region + margin)

@@ -422,7 +422,8 @@ class Trainer:
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=a.lr, eps=a.adam_eps)
         self.pose_states = self._make_pose_states()
         self.safety_loss = SafetyEnsembleLoss(self.agent.ensemble, obs_key=str(cfg.safety.obs_key), seed=cfg.seed,
-                                              expectile=float(cfg.safety.expectile))
+                                              expectile=float(cfg.safety.expectile),
+                                              quantile=cfg.safety.quantile)
         ens = self.agent.ensemble
         self.safety_params = list(ens.heads.parameters() if cfg.safety.share_encoder else ens.parameters())
         self.safety_optim = torch.optim.Adam(self.safety_params, lr=cfg.safety.lr)

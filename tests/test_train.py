@@ -229,12 +229,13 @@ def test_init_from_a_run_trains_only_the_safety_ensemble(smoke_run, tmp_path):
     assert "safety/mse" in metrics and "train/loss_objective" not in metrics
     assert state["config"]["safety"]["expectile"] == 0.25
     assert "another view or side convention" not in (new_dir / "train.log").read_text()
-    # from a run with the SPEC's frames into a mirrored one: allowed, and said
+    # from a run with the SPEC's frames into a mirrored one: allowed, and said; a quantile head
     other = tmp_path / "mirrored"
     out = _run(["+experiment=smoke", f"init_from={run_dir}", "algo.train_policy=false", "env.mirror_left=true",
-                "algo.total_frames=512", f"hydra.run.dir={other}", "logger.mode=disabled"])
+                "safety.quantile=0.1", "algo.total_frames=512", f"hydra.run.dir={other}", "logger.mode=disabled"])
     assert out.returncode == 0, out.stderr[-3000:]
     assert "'mirror_left': (False, True)" in (other / "train.log").read_text()
+    assert runs.load_checkpoint(other)["config"]["safety"]["quantile"] == 0.1
     with pytest.raises(ValueError, match="exclude each other"):
         prepare_run(_compose("+experiment=smoke", f"resume={run_dir}", f"init_from={run_dir}"), tmp_path / "x")
 

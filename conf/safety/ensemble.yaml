@@ -24,6 +24,7 @@ lr: 3.0e-4
 max_grad_norm: 1.0
 epochs: 1                  # ensemble passes over each batch
 expectile: 0.5             # l_safe expectile regressed: 0.5 = mean (MSE); < 0.5 conservative
+quantile: null             # l_safe quantile regressed instead (pinball loss), e.g. 0.02; null = squared loss
 lmbda: 1.0                 # filter: backward where mean - lmbda * std < margin
 margin: 0.0                # mm; 0 = the paper's rule (forward_step mode: added to the step, a noise buffer)
 margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region + margin)

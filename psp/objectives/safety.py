@@ -1,4 +1,4 @@
-"""Bootstrap-weighted MSE for the safety ensemble (SPEC section 9)."""
+"""Bootstrap-weighted MSE for the safety ensemble (SPEC section 9), or an expectile / quantile of it."""
 
 from __future__ import annotations
 
@@ -22,7 +22,18 @@ class SafetyEnsembleLoss(nn.Module):
     expectile of l_safe given the observation (tau = 0.5: the mean, plain MSE), and tau < 0.5
     makes them cautious where the partial view leaves l_safe uncertain. Dividing
     by scale_mm^2 (= l_max) puts the loss on the [0, 1] target scale, so one learning rate fits
-    any l_max. Weights are read from "bootstrap_weights" float[B, K] when the batch carries them
+    any l_max.
+
+    With a ``quantile`` q the squares are replaced by the pinball loss: each head minimises
+
+        (1/K) sum_k [ sum_b w_bk 2 rho_q(y_b - pred_bk) / sum_b w_bk ] / scale_mm,
+        rho_q(r) = q r (r >= 0, under-prediction), (q - 1) r (r < 0, over-prediction),
+
+    whose minimiser is the q-quantile of l_safe given the observation (q = 0.5: the median; the
+    factor 2 makes it the mean absolute error there). Why it is there: an expectile is pulled by
+    how far the larger targets lie, so where one view stands for states 25 mm and 2 mm from a wall
+    the 0.1-expectile still lands far above 2 mm; a quantile below the share of the near states
+    lands on them (experiments/individual_duke_cpu/RESULTS.md, ninth session). Weights are read from "bootstrap_weights" float[B, K] when the batch carries them
     (draw them once per collected batch so that every PPO epoch sees the same resample), else
     drawn here.
 
@@ -32,6 +43,8 @@ class SafetyEnsembleLoss(nn.Module):
         target_key: l_safe target key, float[B] or [B, 1] mm.
         seed: seed of the generator used when weights are drawn here.
         expectile: tau in (0, 1); 0.5 = MSE.
+        quantile: q in (0, 1), or None (default) for the squared loss; with q the expectile must
+            stay 0.5 (one of the two, not both).
 
     Returns (forward): TensorDict with "loss_safety" (scalar, to minimise), "mse_mm2" (plain MSE
     in mm^2 over heads and samples, unweighted: for logging), "rmse_mm" and "std_mm" (mean
@@ -40,11 +53,19 @@ class SafetyEnsembleLoss(nn.Module):
     """
 
     def __init__(self, ensemble: SafetyEnsemble, obs_key: str = "observation",
-                 target_key: str = "safe_distance", seed: int = 0, expectile: float = 0.5):
+                 target_key: str = "safe_distance", seed: int = 0, expectile: float = 0.5,
+                 quantile: float | None = None):
         super().__init__()
         if not 0.0 < float(expectile) < 1.0:
             raise ValueError(f"safety.expectile must lie strictly between 0 and 1 (0.5 = MSE), got {expectile}")
+        if quantile is not None:
+            if not 0.0 < float(quantile) < 1.0:
+                raise ValueError(f"safety.quantile must lie strictly between 0 and 1 (or be null), got {quantile}")
+            if float(expectile) != 0.5:
+                raise ValueError(f"safety.quantile={quantile} and safety.expectile={expectile} both set: the heads "
+                                 "regress one statistic; leave safety.expectile at 0.5 or safety.quantile at null")
         self.expectile = float(expectile)
+        self.quantile = None if quantile is None else float(quantile)
         self.ensemble = ensemble
         self.obs_key = obs_key
         self.target_key = target_key
@@ -66,11 +87,19 @@ class SafetyEnsembleLoss(nn.Module):
         else:
             w = self.draw_weights(pred.shape[0]).to(pred)
         sq = (pred - target).pow(2)  # [B, K]
-        # asymmetric squares: 2(1 - tau) above the target, 2 tau below (both exactly 1 at tau = 0.5)
-        tau = self.expectile
-        sq_fit = sq * torch.where(pred.detach() > target, 2.0 * (1.0 - tau), 2.0 * tau)
-        per_head = (w * sq_fit).sum(0) / w.sum(0).clamp_min(1.0)  # [K]
-        loss = per_head.mean() / self.ensemble.scale_mm**2
+        if self.quantile is None:
+            # asymmetric squares: 2(1 - tau) above the target, 2 tau below (both exactly 1 at tau = 0.5)
+            tau = self.expectile
+            fit = sq * torch.where(pred.detach() > target, 2.0 * (1.0 - tau), 2.0 * tau)
+            scale = self.ensemble.scale_mm**2
+        else:
+            # pinball: 2 rho_q(r), r = y - pred; = 2 max(q r, (q - 1) r)
+            r = target - pred
+            q = self.quantile
+            fit = 2.0 * torch.maximum(q * r, (q - 1.0) * r)
+            scale = self.ensemble.scale_mm
+        per_head = (w * fit).sum(0) / w.sum(0).clamp_min(1.0)  # [K]
+        loss = per_head.mean() / scale
         mse = sq.detach().mean()
         pred = pred.detach()
         std = pred.std(-1, correction=0)  # population std over heads, as SafetyEnsemble.forward

@@ -104,3 +104,48 @@ def test_expectile_below_half_fits_below_the_mean():
         loss(td)["loss_safety"].backward()
         opt.step()
     assert loss(td)["mean_mm"].tolist() == pytest.approx([2.0, 2.0], abs=1e-3)
+
+
+def test_quantile_pinball_by_hand():
+    """q = 0.2, scale 10 mm: an over-prediction by d costs 2 (1 - 0.2) d = 1.6 d, an under-prediction
+    2 * 0.2 d = 0.4 d, divided by the scale (not its square: the loss is linear in mm)."""
+    ens = _ensemble([2.0, 4.0], scale_mm=10.0)
+    td = TensorDict(observation=torch.zeros(2, 2, 2, 2, dtype=torch.uint8),
+                    safe_distance=torch.tensor([1.0, 3.0]), batch_size=[2])
+    td[WEIGHTS_KEY] = torch.tensor([[1.0, 1.0], [3.0, 1.0]])
+    # head 0 (pred 2, weights 1, 3): over 1 by 1 (1.6), under 3 by 1 (0.4 * 3 = 1.2) -> 2.8 / 4 = 0.7
+    # head 1 (pred 4, weights 1, 1): over by 3 (4.8), over by 1 (1.6) -> 6.4 / 2 = 3.2
+    # loss = mean(0.7, 3.2) / 10 = 0.195
+    out = SafetyEnsembleLoss(ens, quantile=0.2)(td)
+    assert out["loss_safety"].item() == pytest.approx(0.195)
+    assert out["mse_mm2"].item() == pytest.approx(3.0)  # logging stays the plain MSE
+    # q = 0.5 is the mean absolute error: head 0 (1 + 3) / 4 = 1, head 1 (3 + 1) / 2 = 2 -> 1.5 / 10
+    assert SafetyEnsembleLoss(ens, quantile=0.5)(td)["loss_safety"].item() == pytest.approx(0.15)
+    with pytest.raises(ValueError, match="safety.quantile must lie strictly between 0 and 1"):
+        SafetyEnsembleLoss(ens, quantile=0.0)
+    with pytest.raises(ValueError, match="both set"):
+        SafetyEnsembleLoss(ens, quantile=0.1, expectile=0.1)
+
+
+def test_quantile_lands_on_the_near_states_where_the_expectile_does_not():
+    """One view, l_safe 2 mm in 10 % of the states and 25 mm in 90 %. The 0.05-quantile is 2 mm
+    (0.05 < 10 %); the 0.05-expectile m solves 0.05 * 0.9 (25 - m) = 0.95 * 0.1 (m - 2), m = 9.4 mm."""
+    ens_q = _ensemble([10.0, 10.0], scale_mm=30.0)
+    ens_e = _ensemble([10.0, 10.0], scale_mm=30.0)
+    y = torch.tensor([2.0] + [25.0] * 9)
+    td = TensorDict(observation=torch.zeros(10, 2, 2, 2, dtype=torch.uint8), safe_distance=y, batch_size=[10])
+    td[WEIGHTS_KEY] = torch.ones(10, 2)
+    fits = {}
+    for name, ens, kw, lr, steps in (("q", ens_q, {"quantile": 0.05}, 0.02, 3000),
+                                     ("e", ens_e, {"expectile": 0.05}, 2.0, 2000)):
+        loss = SafetyEnsembleLoss(ens, **kw)
+        opt = torch.optim.SGD(ens.parameters(), lr=lr)
+        for _ in range(steps):
+            opt.zero_grad()
+            loss(td)["loss_safety"].backward()
+            opt.step()
+        fits[name] = loss(td)["mean_mm"][0].item()
+    m_e = (0.05 * 0.9 * 25 + 0.95 * 0.1 * 2) / (0.05 * 0.9 + 0.95 * 0.1)
+    assert m_e == pytest.approx(9.39, abs=0.01)
+    assert fits["e"] == pytest.approx(m_e, abs=0.05)
+    assert fits["q"] == pytest.approx(2.0, abs=0.1)
