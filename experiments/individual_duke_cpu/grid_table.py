@@ -2,6 +2,7 @@
 
     python experiments/individual_duke_cpu/grid_table.py old5m ft1m   # reads runs/evalgrid/NAME/SEED/VARIANT/results.csv
     python experiments/individual_duke_cpu/grid_table.py --root experiments/individual_duke_cpu/evalgrid old5m  # the copies kept here
+    python experiments/individual_duke_cpu/grid_table.py --pedicles mirror8   # per pedicle over all seeds' episodes.csv
 """
 import collections
 import csv
@@ -13,6 +14,16 @@ args = sys.argv[1:]
 root = "runs/evalgrid"
 if args[:1] == ["--root"]:
     root, args = args[1], args[2:]
+if args[:1] == ["--pedicles"]:
+    from psp.evaluation.tables import pedicle_markdown  # needs the project's environment
+
+    for name in args[1:]:
+        files = sorted(glob.glob(f"{root}/{name}/*/*/episodes.csv"))
+        if not files:
+            sys.exit(f"no episodes.csv under {root}/{name}/*/*/")
+        print(f"{name}: {len(files)} seeds\n")
+        print(pedicle_markdown([r for f in files for r in csv.DictReader(open(f))]))
+    sys.exit(0)
 for name in args:
     for f in sorted(glob.glob(f"{root}/{name}/*/*/results.csv")):
         for r in csv.DictReader(open(f)):
