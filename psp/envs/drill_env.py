@@ -159,7 +159,8 @@ class DrillEnv(EnvBase):
         if cfg.observation:
             obs["observation"] = Bounded(low=0, high=2, shape=(n, *cfg.obs_shape), dtype=torch.uint8, device=dev)
         if self.sim.fine_obs_shape is not None:
-            obs[FINE_OBS_KEY] = Bounded(low=0, high=2, shape=(n, *self.sim.fine_obs_shape), dtype=torch.uint8, device=dev)
+            high = 255 if cfg.fine_obs_counts else 2  # counts: 1 + points per cell (psp/sim/observation.py)
+            obs[FINE_OBS_KEY] = Bounded(low=0, high=high, shape=(n, *self.sim.fine_obs_shape), dtype=torch.uint8, device=dev)
         obs["cost"] = Bounded(low=0.0, high=1.0, shape=one, dtype=torch.float32, device=dev)
         obs["safe_distance"] = Bounded(low=0.0, high=float(cfg.l_max), shape=one, dtype=torch.float32, device=dev)
         for k in FLOAT_INFO_KEYS[2:]:

@@ -1,8 +1,10 @@
 """3D-CNN feature extractor for the rasterised drill-frame observation (SPEC section 7).
 
-The observation is a uint8 grid with three cell values: 0 empty, 1 drill, 2 surface point.
-The encoder turns the cell values into channels (one-hot of the two non-empty values, or a
-learned embedding of all three), runs a Conv3d stack and one fully connected layer.
+The observation is a uint8 grid with three cell values: 0 empty, 1 drill, 2 surface point
+(a counting view, ``SimConfig.fine_obs_counts``: 1 + the number of points, 2..255). The encoder
+turns the cell values into channels (one-hot of the two non-empty values, a learned embedding of
+all three, the value itself, or drill and point count), runs a Conv3d stack and one fully
+connected layer.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import torch
 from torch import nn
 
 NUM_CELL_VALUES = 3  # 0 empty, 1 drill, 2 surface point
-ENCODINGS = ("onehot", "embedding", "value")
+ENCODINGS = ("onehot", "embedding", "value", "counts")
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -30,6 +32,12 @@ def activation_class(name: str) -> type[nn.Module]:
         return _ACTIVATIONS[name]
     except KeyError:
         raise ValueError(f"unknown activation {name!r}; choose one of {sorted(_ACTIVATIONS)}") from None
+
+
+def _count_channels(v: torch.Tensor, dim: int) -> torch.Tensor:
+    """The "counts" encoding: uint8 cells (with a size-1 axis ``dim``) -> float, that axis 2 long:
+    drill (cell == 1) and the number of surface points (cell - 1 where cell >= 2, else 0)."""
+    return torch.cat([(v == 1).float(), (v.float() - 1.0).clamp_(min=0.0) * (v >= 2)], dim=dim)
 
 
 def _per_layer(value: int | Sequence[int], n: int, name: str) -> list[int]:
@@ -55,7 +63,9 @@ class GridEncoder(nn.Module):
         encoding: how cell values become input channels: "onehot" (2 channels: cell == 1,
             cell == 2; empty cells are zero), "embedding" (a learned ``embedding_dim`` vector
             per cell value) or "value" (1 channel: the cell value itself, drill = 1, surface
-            point = 2; the cheapest on CPU, where the float conversion of the grid dominates).
+            point = 2; the cheapest on CPU, where the float conversion of the grid dominates)
+            or "counts" (2 channels: cell == 1, and the number of surface points, cell - 1 where
+            cell >= 2; on a binary grid the same as "onehot"; for a counting view).
         embedding_dim: channels of the "embedding" encoding.
         activation: activation after every layer ("relu", "elu", "tanh", "silu").
     """
@@ -112,7 +122,7 @@ class GridEncoder(nn.Module):
         self.patchify = all(k == s and p == 0 for k, s, p in zip(kernels, strides_, paddings_, strict=True))
 
     def _in_channels(self) -> int:
-        if self.encoding == "onehot":
+        if self.encoding in ("onehot", "counts"):
             return NUM_CELL_VALUES - 1
         if self.encoding == "value":
             return 1
@@ -126,6 +136,8 @@ class GridEncoder(nn.Module):
             # one-hot without the "empty" channel: empty cells carry no signal
             values = torch.arange(1, NUM_CELL_VALUES, device=obs.device, dtype=obs.dtype)
             return (obs.unsqueeze(1) == values.view(1, -1, 1, 1, 1)).float()
+        if self.encoding == "counts":
+            return _count_channels(obs.unsqueeze(1), dim=1)
         return self.embedding(obs.long()).permute(0, 4, 1, 2, 3)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -157,7 +169,7 @@ class GridEncoder(nn.Module):
         as one 2/4/8-byte word where it can. Returns Conv3d's layout float[B, C, X', Y', Z'],
         so ``fc`` is unchanged.
 
-        Layer 1 is sparse: with the "value" and "onehot" encodings an empty patch has input 0
+        Layer 1 is sparse: with the "value", "onehot" and "counts" encodings an empty patch has input 0
         and output act(b) exactly, so only non-empty patches (about 1 in 8 in a PPO batch of the
         CPU preset) are converted to float and multiplied; the rest are filled with act(b).
         """
@@ -210,6 +222,8 @@ class GridEncoder(nn.Module):
         if self.encoding == "onehot":
             values = torch.arange(1, NUM_CELL_VALUES, device=patches.device, dtype=patches.dtype)
             return (patches.unsqueeze(-1) == values).flatten(1).float()
+        if self.encoding == "counts":
+            return _count_channels(patches.unsqueeze(-1), dim=-1).flatten(1)
         return self.embedding(patches.long()).flatten(1)
 
     def _first_layer(self, patches: torch.Tensor, conv: nn.Conv3d, act: nn.Module) -> torch.Tensor:

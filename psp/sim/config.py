@@ -34,7 +34,7 @@ KERNELS = ("auto", "native", "torch")
 #: with ``SimConfig.differences``; the key names are psp.sim.observation's.
 VIEW_KEYS: dict[str, tuple[str, ...]] = {
     "observation": ("obs_shape", "obs_cell", "obs_center", "mirror_left"),
-    "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "mirror_left"),
+    "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "fine_obs_counts", "mirror_left"),
 }
 
 
@@ -95,6 +95,10 @@ class SimConfig:
     fine_obs_shape: tuple[int, int, int] | None = None  # cells along e_x, e_y, e_z of B
     fine_obs_cell: float = 2.0  # cell edge, mm
     fine_obs_center: tuple[float, float, float] = (0.0, 0.0, 0.0)  # box centre in B (mm from the tip)
+    # the fine view's cells hold 1 + how many surface points fall in them (2..255; one point = 2 as
+    # in the binary view) instead of 2 for any: the noisy points' sub-cell positions survive
+    # (psp/sim/observation.py; read it with the encoder's "counts" encoding)
+    fine_obs_counts: bool = False
     # canonical side (not in the SPEC; false = the SPEC's frames): drills on a left-side instance
     # see and act in the mirror image of their world (x -> -x), so every target looks like a
     # right-side one. With M = diag(-1, 1, 1) the mirrored pose of (p, R) is (M p, M R D),
@@ -162,6 +166,10 @@ class SimConfig:
                                   optional=True)
         if self.fine_obs_shape is not None and not self.observation:
             problems.append("fine_obs_shape needs observation=true (the fine view is a second observation)")
+        if not isinstance(self.fine_obs_counts, bool):
+            problems.append(f"fine_obs_counts must be true or false, got {self.fine_obs_counts!r}")
+        elif self.fine_obs_counts and self.fine_obs_shape is None:
+            problems.append("fine_obs_counts needs the fine view on (fine_obs_shape = [X, Y, Z])")
         if not isinstance(self.mirror_left, bool):
             problems.append(f"mirror_left must be true or false, got {self.mirror_left!r}")
         if self.surface_stride < 1:

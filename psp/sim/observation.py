@@ -15,6 +15,13 @@ The drill is fixed in B, so its cells depend only on the diameter: ``DrillCells`
 cell, the distance from the axis to the cell's (y, z) rectangle and whether its x-range meets
 [-L, 0]; a cell is drill when that distance <= r. Surface points overwrite the drill: they are
 the information, the drill cells only encode the diameter.
+
+With ``counts`` (the fine view's option ``SimConfig.fine_obs_counts``, not in the SPEC) a cell
+holds how many points fall in it: obs = 1 + count (one point = SURFACE = 2, as above; capped at
+255), else the drill or 0, so min(obs, 2) is the binary grid. Why: the points' noise (1-3 mm) is
+about a 4 mm cell, and where a column's points fall tells where the surface is to a fraction of
+a cell, which the binary grid throws away (experiments/individual_duke_cpu/RESULTS.md, ninth
+session: one pose's predicted l_safe spans 0-29 mm over surface-noise draws).
 """
 
 from __future__ import annotations
@@ -92,7 +99,7 @@ def drill_frame(points: torch.Tensor, tip: torch.Tensor, rot: torch.Tensor) -> t
 
 
 def rasterize(points: torch.Tensor, tip: torch.Tensor, rot: torch.Tensor, radius: torch.Tensor,
-              cells: DrillCells, q: torch.Tensor | None = None) -> torch.Tensor:
+              cells: DrillCells, q: torch.Tensor | None = None, counts: bool = False) -> torch.Tensor:
     """The observation grid.
 
     Args:
@@ -101,8 +108,9 @@ def rasterize(points: torch.Tensor, tip: torch.Tensor, rot: torch.Tensor, radius
         cells: the box (see ``DrillCells``).
         q: the points already in B (``drill_frame``), so that two views of one state share the
             transform; None computes it.
+        counts: cells with points hold 1 + their number of points (capped at 255, module docstring).
     Returns:
-        uint8[N, X, Y, Z] with SURFACE (2), DRILL (1), 0.
+        uint8[N, X, Y, Z] with SURFACE (2), DRILL (1), 0; with ``counts`` 2..255 for 1..254+ points.
     """
     n = tip.shape[0]
     X, Y, Z = cells.shape
@@ -115,6 +123,11 @@ def rasterize(points: torch.Tensor, tip: torch.Tensor, rot: torch.Tensor, radius
     i = f.to(torch.int64)
     lin = (i[..., 0] * Y + i[..., 1]) * Z + i[..., 2]
     lin = torch.where(inside, lin, torch.zeros_like(lin))
+    if counts:
+        n_pts = torch.zeros(n, X * Y * Z, dtype=torch.int32, device=obs.device)
+        n_pts.scatter_add_(1, lin, inside.to(torch.int32))  # outside points add 0 at cell 0
+        obs = torch.where(n_pts > 0, (n_pts + 1).clamp_(max=255).to(torch.uint8), obs)
+        return obs.view(n, X, Y, Z)
     src = torch.where(inside, torch.full_like(lin, SURFACE, dtype=torch.uint8), torch.zeros_like(lin, dtype=torch.uint8))
     # amax: outside points write 0 at cell 0, which changes nothing
     obs.scatter_reduce_(1, lin, src, reduce="amax")

@@ -689,7 +689,8 @@ class Simulator:
             raise RuntimeError(what)
         if q is None:
             q = self.points_in_drill_frame(state)
-        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells, q=q)
+        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells, q=q,
+                         counts=fine and self.config.fine_obs_counts)
 
     def points_in_drill_frame(self, state: SimState) -> torch.Tensor:
         """float[N, M, 3]: the episode's surface points in B, q = R^T (p - tip); on a mirrored

@@ -62,6 +62,9 @@ def test_fine_view_is_an_observation_key(instances):
     td = env.rollout(3)
     assert td[FINE_OBS_KEY].shape == (2, 3, 6, 4, 4) and td["next", FINE_OBS_KEY].dtype == torch.uint8
     assert FINE_OBS_KEY not in make(instances).observation_spec.keys()  # off by default
+    counted = make(instances, n=2, fine_obs_shape=(6, 4, 4), fine_obs_cell=2.0, fine_obs_counts=True)
+    check_env_specs(counted, seed=0)
+    assert counted.observation_spec[FINE_OBS_KEY].space.high.max() == 255  # 1 + points per cell
 
 
 def test_observation_off_and_not_privileged(instances):

@@ -87,7 +87,7 @@ def _assert_patch_path_matches_conv(enc, obs):
         torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("encoding", ["value", "onehot", "embedding"])
+@pytest.mark.parametrize("encoding", ["value", "onehot", "embedding", "counts"])
 def test_patch_path_is_the_conv_stack(encoding):
     """kernel = stride, no padding: the patch-matmul path gives Conv3d's features and gradients
     (grid 18 x 16 x 9 is not a multiple of the patches: the remainder is dropped, as Conv3d does)."""
@@ -95,7 +95,7 @@ def test_patch_path_is_the_conv_stack(encoding):
     enc = GridEncoder((18, 16, 9), channels=(4, 6), kernel_sizes=(4, 2), strides=(4, 2), paddings=0,
                       encoding=encoding)
     assert enc.patchify
-    obs = torch.randint(0, 3, (5, 18, 16, 9), dtype=torch.uint8)
+    obs = torch.randint(0, 6 if encoding == "counts" else 3, (5, 18, 16, 9), dtype=torch.uint8)
     _assert_patch_path_matches_conv(enc, obs)
     # overlapping kernels keep Conv3d
     assert not GridEncoder((16, 16, 8), channels=(4,), kernel_sizes=3, strides=2, paddings=1).patchify
@@ -119,3 +119,15 @@ def test_sparse_first_layer_is_the_conv_stack(encoding, shape):
     # the all-empty grid: every layer-1 output is act(b1), so the features are a constant row
     empty = enc(torch.zeros(2, *shape, dtype=torch.uint8))
     assert torch.equal(empty[0], empty[1])
+
+
+def test_counts_encoding_by_hand():
+    """Cells 0 (empty), 1 (drill), 2 (one point), 5 (four points): channels drill = (0, 1, 0, 0),
+    points = (0, 0, 1, 4); on a binary grid (0, 1, 2) the same as "onehot"."""
+    enc = GridEncoder((4, 1, 1), channels=(2,), kernel_sizes=1, strides=1, paddings=0, encoding="counts")
+    obs = torch.tensor([0, 1, 2, 5], dtype=torch.uint8).view(1, 4, 1, 1)
+    ch = enc.channels_of(obs)
+    assert ch[0, :, :, 0, 0].tolist() == [[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 4.0]]
+    onehot = GridEncoder((4, 1, 1), channels=(2,), kernel_sizes=1, strides=1, paddings=0, encoding="onehot")
+    binary = obs.clamp(max=2)
+    assert torch.equal(enc.channels_of(binary), onehot.channels_of(binary))

@@ -11,6 +11,7 @@ from psp.sim import OUTPUT_KEYS, InstanceSampler, SimConfig, Simulator
 from psp.sim.damage import damage_count
 from psp.sim.frames import frame_from_direction
 from psp.sim.motion import draw_unit_noise
+from psp.sim.observation import DrillCells, rasterize
 from psp.sim.state import tensor_fields
 from tests.sim.synthetic import slab_anatomy
 
@@ -245,6 +246,44 @@ def test_fine_view_shifted_box_worked_by_hand(inst):
     want = torch.zeros(10, 8, 8, dtype=torch.uint8)
     want[:, 2:6, 2:6] = 1
     assert torch.equal(drill, want)
+
+
+def test_rasterize_counts_worked_by_hand():
+    """A 2 x 2 x 2 box of 4 mm cells centred 4 mm behind the tip (x in [-8, 0], y, z in [-4, 4]):
+    three points in cell (0, 0, 0), one in (1, 1, 1), one outside. Binary: 2 in both cells;
+    counts: 1 + 3 = 4 and 1 + 1 = 2. The drill (radius 1 mm) meets every cell (all touch the axis)
+    and stays 1 where no point falls; min(counts, 2) is the binary grid."""
+    cells = DrillCells((2, 2, 2), 4.0, (-4.0, 0.0, 0.0), drill_length=200.0)
+    tip, rot = torch.zeros(1, 3), torch.eye(3)[None]
+    pts = torch.tensor([[[-7.0, -3.0, -3.0], [-6.0, -1.0, -2.0], [-5.0, -0.5, -0.5],
+                         [-1.0, 1.0, 3.0], [5.0, 0.0, 0.0]]])
+    radius = torch.tensor([1.0])
+    binary = rasterize(pts, tip, rot, radius, cells)
+    counts = rasterize(pts, tip, rot, radius, cells, counts=True)
+    want = torch.ones(1, 2, 2, 2, dtype=torch.uint8)
+    want[0, 0, 0, 0], want[0, 1, 1, 1] = 4, 2
+    assert torch.equal(counts, want)
+    assert torch.equal(binary, want.clamp(max=2))
+    # 300 points in one cell: capped at 255
+    many = torch.tensor([-7.0, -3.0, -3.0]).expand(1, 300, 3).contiguous()
+    assert rasterize(many, tip, rot, radius, cells, counts=True)[0, 0, 0, 0] == 255
+
+
+def test_counting_fine_view_is_the_binary_one_below_two(inst):
+    """fine_obs_counts: over a random rollout the fine view clamped at 2 equals the binary fine view,
+    some cell counts more than one point, the main view is unchanged; the env spec bounds it at 255."""
+    kw = dict(obs_shape=(8, 8, 4), obs_cell=8.0, obs_center=(16.0, 0.0, 0.0), fine_obs_shape=(8, 8, 4),
+              fine_obs_cell=8.0, fine_obs_center=(16.0, 0.0, 0.0))
+    _, counted = rollout(Simulator(inst, SimConfig(**kw, fine_obs_counts=True)), 5, n=6, steps=6)
+    _, binary = rollout(Simulator(inst, SimConfig(**kw)), 5, n=6, steps=6)
+    for a, b in zip(counted, binary, strict=True):
+        assert torch.equal(a["observation_fine"].clamp(max=2), b["observation_fine"])
+        assert torch.equal(a["observation"], b["observation"])
+    assert any((o["observation_fine"] > 2).any() for o in counted)
+    with pytest.raises(ValueError, match="fine_obs_counts needs the fine view"):
+        SimConfig(fine_obs_counts=True)
+    with pytest.raises(ValueError, match="fine_obs_counts must be true or false"):
+        SimConfig(**kw, fine_obs_counts=1)
 
 
 @pytest.mark.slow
