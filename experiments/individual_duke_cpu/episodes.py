@@ -32,3 +32,10 @@ def evaluate_episodes(checkpoint: str, episodes: int, seed: int, safety: dict | 
 def unsafe_per_episode(ro: TensorDictBase) -> torch.Tensor:
     """bool[N]: the episode was ever unsafe, its start pose included (as psp.evaluation.rollout counts)."""
     return (ro["next", "cost"][..., 0].amax(1) > 0) | (ro["cost"][:, 0, 0] > 0)
+
+
+def first_unsafe_steps(ro: TensorDictBase) -> list[tuple[int, int | None]]:
+    """(episode, t) of each unsafe episode's first unsafe step; t None where only the start pose was unsafe."""
+    cost = ro["next", "cost"][..., 0]
+    return [(i, int(torch.nonzero(cost[i] > 0)[0]) if (cost[i] > 0).any() else None)
+            for i in torch.nonzero(unsafe_per_episode(ro)).flatten().tolist()]

@@ -15,9 +15,10 @@ ensemble cannot tell from the right one is then predicted with the right one's l
 import argparse
 
 import torch
-from episodes import evaluate_episodes, unsafe_per_episode
+from episodes import evaluate_episodes, first_unsafe_steps
 
 from psp.evaluation.evaluator import make_eval_env
+from psp.sim.frames import axis_angle
 
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint")
@@ -28,16 +29,13 @@ ap.add_argument("--draws", type=int, default=64, help="surface-noise draws per s
 args = ap.parse_args()
 safety = {"margin_mode": "forward_step", "margin": 0.5, "lmbda": args.lmbda}
 loaded, inst, ro = evaluate_episodes(args.checkpoint, args.episodes, args.seed, safety)
-cost = ro["next", "cost"][..., 0]
 M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
 D = torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64))
 
 
 def rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Proper rotation taking unit a to unit b (Rodrigues, a != -b)."""
-    v, c = torch.linalg.cross(a, b), torch.dot(a, b)
-    k = torch.tensor([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=a.dtype)
-    return torch.eye(3, dtype=a.dtype) + k + k @ k / (1.0 + c)
+    """Proper rotation taking unit a to unit b (about a x b)."""
+    return axis_angle(torch.linalg.cross(a, b), torch.arccos(torch.dot(a, b).clamp(-1.0, 1.0)))
 
 
 def gs(i: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -46,15 +44,12 @@ def gs(i: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.as_tensor(g.entry, dtype=torch.float64), d / d.norm()
 
 
-names = [i.name for i in inst]
 cases = []
-for ep in torch.nonzero(unsafe_per_episode(ro)).flatten().tolist():
-    if not (cost[ep] > 0).any():
+for ep, t in first_unsafe_steps(ro):
+    if t is None:  # unsafe at the start pose only
         continue
-    t = int(torch.nonzero(cost[ep] > 0)[0])
     i = int(ro["instance"][ep, 0, 0])
-    level, side = names[i].split("/")[1], names[i].split("/")[2]
-    j = names.index(f"{names[i].split('/')[0]}/{level}/{'right' if side == 'left' else 'left'}")
+    j = next(k for k, o in enumerate(inst) if (o.human, o.level) == (inst[i].human, inst[i].level) and o.side != inst[i].side)
     priv = ro["privileged"][ep, t].apply(lambda x: x.double())
     p, R = priv["tip"], priv["rot"]
     (e_i, g_i), (e_j, g_j) = gs(i), gs(j)
@@ -79,8 +74,8 @@ for ep, t, i, j, p, R, p2, R2, l_ep, m_ep, s_ep in cases:
         out = loaded.agent.safety(td.select(*[k for _, k, _ in loaded.safety_grids()]))
     m, s, l = out["safety_mean"].reshape(-1), out["safety_std"].reshape(-1), td["safe_distance"].reshape(-1)
     stop = filt.intervenes(td, m, s, torch.zeros_like(ids))  # action 0 = forward
-    for half, name, extra in ((slice(0, n), names[i], f"{m_ep:.1f} ({s_ep:.2f}), true {l_ep:.1f}"),
-                              (slice(n, 2 * n), f"{names[j]} (mirror twin)", "")):
+    for half, name, extra in ((slice(0, n), inst[i].name, f"{m_ep:.1f} ({s_ep:.2f}), true {l_ep:.1f}"),
+                              (slice(n, 2 * n), f"{inst[j].name} (mirror twin)", "")):
         mm = m[half]
         print(f"| {ep} | {t} | {name} | {l[half].mean():.1f} | {extra} | {mm.mean():.1f} ({mm.min():.1f}-{mm.max():.1f}) "
               f"| {s[half].mean():.2f} | {100 * stop[half].float().mean():.0f} |")

@@ -10,7 +10,7 @@ import argparse
 from collections import Counter
 
 import torch
-from episodes import evaluate_episodes, unsafe_per_episode
+from episodes import evaluate_episodes, first_unsafe_steps, unsafe_per_episode
 
 from psp.evaluation.metrics import angle_to_gs
 from psp.sim.motion import ACTION_NAMES
@@ -49,11 +49,10 @@ def offset_from_gs(tip: torch.Tensor, axis: torch.Tensor, entry: torch.Tensor, g
     return float((cross - entry).norm())
 
 
-for i in torch.nonzero(unsafe).flatten().tolist():  # i = the episode number of psp.evaluate's episodes.csv
-    if not (cost[i] > 0).any():  # unsafe at the start pose only
+for i, t in first_unsafe_steps(ro):  # i = the episode number of psp.evaluate's episodes.csv
+    if t is None:  # unsafe at the start pose only
         rows.append((inst[int(ro["instance"][i, 0, 0])].name, i, "unsafe start pose"))
         continue
-    t = int(torch.nonzero(cost[i] > 0)[0])
     iid = int(ro["instance"][i, 0, 0])
     c[(names[int(act[i, t])], int(reg[i, t]), int(reg2[i, t]))] += 1
     priv = ro["privileged"][i, t].apply(lambda x: x.double())

@@ -37,7 +37,7 @@ def activation_class(name: str) -> type[nn.Module]:
 def _count_channels(v: torch.Tensor, dim: int) -> torch.Tensor:
     """The "counts" encoding: uint8 cells (with a size-1 axis ``dim``) -> float, that axis 2 long:
     drill (cell == 1) and the number of surface points (cell - 1 where cell >= 2, else 0)."""
-    return torch.cat([(v == 1).float(), (v.float() - 1.0).clamp_(min=0.0) * (v >= 2)], dim=dim)
+    return torch.cat([(v == 1).float(), (v.float() - 1.0).clamp_(min=0.0)], dim=dim)  # 0, 1 -> 0 points
 
 
 def _per_layer(value: int | Sequence[int], n: int, name: str) -> list[int]:

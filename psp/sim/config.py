@@ -166,12 +166,11 @@ class SimConfig:
                                   optional=True)
         if self.fine_obs_shape is not None and not self.observation:
             problems.append("fine_obs_shape needs observation=true (the fine view is a second observation)")
-        if not isinstance(self.fine_obs_counts, bool):
-            problems.append(f"fine_obs_counts must be true or false, got {self.fine_obs_counts!r}")
-        elif self.fine_obs_counts and self.fine_obs_shape is None:
+        for name in ("fine_obs_counts", "mirror_left"):
+            if not isinstance(getattr(self, name), bool):
+                problems.append(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.fine_obs_counts is True and self.fine_obs_shape is None:
             problems.append("fine_obs_counts needs the fine view on (fine_obs_shape = [X, Y, Z])")
-        if not isinstance(self.mirror_left, bool):
-            problems.append(f"mirror_left must be true or false, got {self.mirror_left!r}")
         if self.surface_stride < 1:
             problems.append(f"surface_stride must be >= 1, got {self.surface_stride}")
         for name in ("surface_noise_std", "surface_noise_uniform", "surface_rigid_std"):
