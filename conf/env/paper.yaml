@@ -43,6 +43,7 @@ fine_obs_shape: null
 fine_obs_cell: 2.0
 fine_obs_center: [-28.0, 0.0, 0.0]
 fine_obs_counts: false     # true: the fine view counts the surface points per cell (1 + count; read with encoding counts)
+fine_surface_stride: null  # the fine view's own stride (divides surface_stride; null = the same): more points per cell
 # canonical side (not in the SPEC; false = the SPEC): left-side targets are shown and steered as
 # their mirror image (x -> -x), so the policy and the safety ensemble learn one side's problem
 # (docs/simulator.md, "Canonical side")

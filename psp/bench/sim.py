@@ -82,7 +82,7 @@ def bench_reference(instances, obs: str, steps: int) -> dict:
     ref = ReferenceSim(instances, cfg)
     g = torch.Generator().manual_seed(0)
     state, _ = sim.initial_state(1, g)
-    surf = state.surface[0].double().numpy()
+    surf = state.surface[0, : sim.view_points].double().numpy()  # the actor view's points
     d = ref.start(int(state.instance[0]), state.tip[0].double().numpy(), state.rot[0].double().numpy(),
                   scale=state.scale[0].double().numpy(), surface=surf[surf[:, 0] < 1e5])
     rng = np.random.default_rng(0)

@@ -33,8 +33,9 @@ KERNELS = ("auto", "native", "torch")
 #: was trained on (mirror_left: a left target's grid shows its mirror image). Compare two configs
 #: with ``SimConfig.differences``; the key names are psp.sim.observation's.
 VIEW_KEYS: dict[str, tuple[str, ...]] = {
-    "observation": ("obs_shape", "obs_cell", "obs_center", "mirror_left"),
-    "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "fine_obs_counts", "mirror_left"),
+    "observation": ("obs_shape", "obs_cell", "obs_center", "mirror_left", "surface_stride"),
+    "observation_fine": ("fine_obs_shape", "fine_obs_cell", "fine_obs_center", "fine_obs_counts", "mirror_left",
+                         "surface_stride", "fine_surface_stride"),
 }
 
 
@@ -106,6 +107,10 @@ class SimConfig:
     # +/-gamma swap (docs/simulator.md, "Canonical side"). Physics, reward and l_safe are unchanged.
     mirror_left: bool = False
     surface_stride: int = 1  # keep every k-th (x, z) column of U_cor (1 = all)
+    # the fine view's own, denser stride (not in the SPEC; null = surface_stride): it must divide
+    # surface_stride, so the actor's points are a subset of the fine view's, with the same noise
+    # (more points per cell let the safety ensemble's view average the per-point noise)
+    fine_surface_stride: int | None = None
     surface_noise_std: float = 1.0  # per-point Gaussian noise, mm (drawn once per episode)
     surface_noise_uniform: float = 2.0  # per-point uniform noise in [-u, u] mm
     surface_rigid_std: float = 0.0  # per-episode rigid offset of all points (registration error), mm
@@ -173,6 +178,13 @@ class SimConfig:
             problems.append("fine_obs_counts needs the fine view on (fine_obs_shape = [X, Y, Z])")
         if self.surface_stride < 1:
             problems.append(f"surface_stride must be >= 1, got {self.surface_stride}")
+        fs = self.fine_surface_stride
+        if fs is not None:
+            if isinstance(fs, bool) or not isinstance(fs, int) or fs < 1 or self.surface_stride % fs:
+                problems.append(f"fine_surface_stride must be null or a whole number >= 1 that divides surface_stride "
+                                f"({self.surface_stride}), so the actor's points are a subset of the fine view's; got {fs!r}")
+            elif self.fine_obs_shape is None:
+                problems.append("fine_surface_stride needs the fine view on (fine_obs_shape = [X, Y, Z])")
         for name in ("surface_noise_std", "surface_noise_uniform", "surface_rigid_std"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} must be >= 0 mm, got {getattr(self, name)}")

@@ -37,17 +37,20 @@ FINE_OBS_KEY = "observation_fine"  # the output / env key of the fine view (SimC
 FAR = 1.0e6  # padding points sit here, outside every box
 
 
-def dorsal_surface(grid: LabelGrid, stride: int = 1) -> np.ndarray:
+def dorsal_surface(grid: LabelGrid, stride: int = 1, skip_stride: int | None = None) -> np.ndarray:
     """float64[M, 3] world centres of the first bone voxel of each (x, z) column going +y.
 
     Columns without bone give no point; ``stride`` keeps columns with x and z indices
-    divisible by it (thinning for coarse observation cells).
+    divisible by it (thinning for coarse observation cells); ``skip_stride`` then drops the
+    columns with both indices divisible by it (the points a coarser set already has).
     """
     bone = (grid.labels == CORTICAL) | (grid.labels == CANCELLOUS)  # [X, Y, Z]
     has = bone.any(axis=1)  # [X, Z]
     first = bone.argmax(axis=1)  # [X, Z] first True along y
     keep = np.zeros_like(has)
     keep[::stride, ::stride] = True
+    if skip_stride is not None:
+        keep[::skip_stride, ::skip_stride] = False
     ix, iz = np.nonzero(has & keep)
     iy = first[ix, iz]
     return grid.index_to_world(np.stack([ix, iy, iz], axis=-1))

@@ -191,7 +191,8 @@ class Simulator:
             ordinal[offs[gi] + m] = np.arange(len(m), dtype=np.int32)
         self._ordinal = torch.from_numpy(ordinal)
         self.record_bytes = record_bytes(self.num_preserve)
-        centers, skin, skin_offset, surf = [], [], [0], []
+        centers, skin, skin_offset, surf, extra = [], [], [0], [], []
+        dense = cfg.fine_surface_stride not in (None, cfg.surface_stride)
         for g in grids:
             lab = g.labels
             bone = (lab == CORTICAL) | (lab == CANCELLOUS)
@@ -206,16 +207,26 @@ class Simulator:
             skin.append((g.origin[1] + s * (first - 0.5)).ravel())
             skin_offset.append(skin_offset[-1] + first.size)
             surf.append(dorsal_surface(g, cfg.surface_stride))
+            if dense:  # the fine view's extra columns (SimConfig.fine_surface_stride)
+                extra.append(dorsal_surface(g, cfg.fine_surface_stride, skip_stride=cfg.surface_stride))
         self._center = torch.tensor(np.stack(centers), dtype=torch.float32)
         self._grid_shape = torch.tensor([g.shape for g in grids], dtype=torch.int64)
         self._grid_origin = torch.tensor(np.stack([g.origin for g in grids]), dtype=torch.float32)
         self._skin = torch.tensor(np.concatenate(skin), dtype=torch.float32)
         self._skin_offset = torch.tensor(skin_offset[:-1], dtype=torch.int64)
+        # float[G, M, 3] padded with FAR: the actor's points (surface_stride) in the first
+        # ``view_points`` slots, then the fine view's extra ones; the first view reads only the
+        # leading slots, the fine view all of them, so both see the same noisy points
         m = max(1, max(len(p) for p in surf))
-        pts = np.full((len(grids), m, 3), FAR, dtype=np.float32)
+        me = max((len(p) for p in extra), default=0)
+        pts = np.full((len(grids), m + me, 3), FAR, dtype=np.float32)
         for gi, p in enumerate(surf):
             pts[gi, : len(p)] = p
+        for gi, p in enumerate(extra):
+            pts[gi, m: m + len(p)] = p
         self._surface = torch.from_numpy(pts)
+        #: int: leading slots of ``SimState.surface`` that the "observation" view reads
+        self.view_points = m
 
         # --- per-instance tables ---
         self._grid_of = torch.tensor(grid_of, dtype=torch.int64)
@@ -689,7 +700,10 @@ class Simulator:
             raise RuntimeError(what)
         if q is None:
             q = self.points_in_drill_frame(state)
-        return rasterize(state.surface, state.tip, state.rot, 0.5 * state.diameter, cells, q=q,
+        points = state.surface
+        if not fine and points.shape[1] > self.view_points:  # the fine view's extra points are not the actor's
+            points, q = points[:, : self.view_points], q[:, : self.view_points]
+        return rasterize(points, state.tip, state.rot, 0.5 * state.diameter, cells, q=q,
                          counts=fine and self.config.fine_obs_counts)
 
     def points_in_drill_frame(self, state: SimState) -> torch.Tensor:

@@ -97,7 +97,7 @@ def rollout_compare(seed: int, n: int = 3, steps: int = 3, noise: bool = True, t
     state, out = sim.initial_state(n, gen, instance=instance, scale=sc, tip=tip, rot=rot)
     drills = []
     for i in range(n):
-        surf = state.surface[i].double().numpy()
+        surf = state.surface[i, : sim.view_points].double().numpy()  # the actor view's points
         drills.append(ref.start(int(instance[i]), state.tip[i].double().numpy(), state.rot[i].double().numpy(),
                                 scale=sc[i].double().numpy(), surface=surf[surf[:, 0] < 1e5]))
     rows = []

@@ -286,6 +286,53 @@ def test_counting_fine_view_is_the_binary_one_below_two(inst):
         SimConfig(**kw, fine_obs_counts=1)
 
 
+def test_denser_fine_view_worked_by_hand():
+    """fine_surface_stride 1 under surface_stride 2 on the slab without no-go (bone columns x-index 10..49, z-index
+    5..34, all at y-index 60): the actor keeps the 20 x 15 = 300 columns with both indices even, the
+    fine view all 40 x 30 = 1,200 (the 300 first, then the other 900, each at y = 60.5 mm). In a
+    rollout the actor's view equals a stride-2 simulator's layout (same leading points), and the fine
+    view over the same box has every surface cell of the actor's view and, counting, 4x the points
+    (1,200 against 300 with the noise off)."""
+    kw = dict(obs_shape=(8, 8, 4), obs_cell=8.0, obs_center=(16.0, 0.0, 0.0), fine_obs_shape=(8, 8, 4),
+              fine_obs_cell=8.0, fine_obs_center=(16.0, 0.0, 0.0), surface_stride=2)
+    inst = slab_anatomy(d_mm=D)
+    dense = Simulator(inst, SimConfig(**kw, fine_surface_stride=1, fine_obs_counts=True))
+    plain = Simulator(inst, SimConfig(**kw))
+    assert dense.view_points == plain.view_points == 300
+    pts = dense._surface[0]
+    assert pts.shape == (1200, 3) and torch.equal(pts[:300], plain._surface[0])
+    assert torch.all(pts[:, 1] == 60.5)
+    ix, iz = (pts[:, 0] + 29.5).round().long(), (pts[:, 2] + 19.5).round().long()  # centres i - 29.5, k - 19.5
+    assert torch.all((ix[:300] % 2 == 0) & (iz[:300] % 2 == 0)) and not torch.any((ix[300:] % 2 == 0) & (iz[300:] % 2 == 0))
+    assert len(set(zip(ix.tolist(), iz.tolist(), strict=True))) == 1200
+    # no noise: a drill far above the slab sees it straight ahead; a rollout with the default noise
+    quiet = Simulator(inst, SimConfig(**kw, fine_surface_stride=1, fine_obs_counts=True, surface_noise_std=0.0,
+                                      surface_noise_uniform=0.0))
+    tip, rot = straight(1, x=10.0, y=40.0)
+    _, out = quiet.initial_state(1, torch.Generator().manual_seed(0), tip=tip, rot=rot)
+    main, fine = out["observation"], out["observation_fine"]
+    assert torch.equal(fine >= 2, main == 2)  # same cells hold points (8 mm cells, 2 x 2 columns each)
+    # the box (x in [-16, 48] mm ahead, +-32, +-16 sideways) holds the whole slab, 20.5 mm ahead:
+    # counting, the fine view finds all 1,200 points; at the actor's stride it would find 300
+    assert int((fine[fine >= 2].long() - 1).sum()) == 1200
+    sparse = Simulator(inst, SimConfig(**kw, fine_obs_counts=True, surface_noise_std=0.0, surface_noise_uniform=0.0))
+    f2 = sparse.initial_state(1, torch.Generator().manual_seed(0), tip=tip, rot=rot)[1]["observation_fine"]
+    assert int((f2[f2 >= 2].long() - 1).sum()) == 300
+    for sim_a in (dense, quiet):
+        _, outs = rollout(sim_a, 7, n=5, steps=5)
+        for o in outs:
+            assert torch.equal(o["observation_fine"] >= 2, (o["observation_fine"] >= 2) | (o["observation"] == 2))
+    # same stride twice = the option off: same layout, same random stream, same outputs
+    same = Simulator(inst, SimConfig(**kw, fine_surface_stride=2))
+    for a, b in zip(rollout(same, 3, n=4, steps=3)[1], rollout(plain, 3, n=4, steps=3)[1], strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in ("observation", "observation_fine"))
+    for bad in (3, 0, True, 1.0):
+        with pytest.raises(ValueError, match="fine_surface_stride must be null or a whole number"):
+            SimConfig(**kw, fine_surface_stride=bad)
+    with pytest.raises(ValueError, match="fine_surface_stride needs the fine view"):
+        SimConfig(surface_stride=2, fine_surface_stride=1)
+
+
 @pytest.mark.slow
 def test_compiled_kernels_match_eager(inst):
     """SimConfig.compile = True (torch.compile of the kernels) gives the eager results."""
