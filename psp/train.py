@@ -56,6 +56,16 @@ POSE_SEED_OFFSET = 104_729  # the pose sampler's seed is cfg.seed + this (+ 1000
 # --- config ---------------------------------------------------------------------------------
 
 
+def view_differences(theirs: Any, ours: Any, keys: Sequence[str] = (OBS_KEY,)) -> dict[str, tuple]:
+    """{env key: (theirs, ours)} where two env config nodes show the grids ``keys`` otherwise
+    (psp.sim.config.VIEW_KEYS: box, cells, side convention, point strides)."""
+    from psp.envs.factory import sim_config
+    from psp.sim.config import VIEW_KEYS
+
+    names = tuple(dict.fromkeys(f for k in keys if k in VIEW_KEYS for f in VIEW_KEYS[k]))
+    return sim_config(theirs).differences(sim_config(ours), names)
+
+
 def typed(cfg: DictConfig | dict) -> DictConfig:
     """Merge ``cfg`` onto the ``TrainConfig`` schema: unknown keys and wrong types fail here
     with the key's full name (Hydra does the same at composition; this covers saved configs)."""
@@ -577,11 +587,7 @@ class Trainer:
         log.info("actor and critic initialised from %s (%d frames there)", source, int(state.get("frames", 0)))
         # the weights read the grid as their run showed it: say so when this run shows it otherwise
         # (a warning, not a refusal: fine-tuning a policy on another view or side convention can be the point)
-        from psp.envs.factory import sim_config
-        from psp.sim.config import VIEW_KEYS
-
-        theirs = sim_config((state.get("config") or {}).get("env"))
-        diff = theirs.differences(sim_config(self.cfg.env), VIEW_KEYS["observation"])
+        diff = view_differences((state.get("config") or {}).get("env"), self.cfg.env)
         if diff:
             log.warning("init_from %s: its policy was trained on another view or side convention than this run's env "
                         "(theirs vs this run's: %s); it starts from weights that read the grid otherwise", source, diff)
@@ -870,6 +876,12 @@ def prepare_run(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -
             raise ValueError(f"on resume a config group cannot change ({o!r}); start a new run instead")
         dotlist.append(o)
     cfg = typed(OmegaConf.merge(base, OmegaConf.from_dotlist(dotlist), {"resume": str(resume_dir)}))
+    # the checkpoint's networks learned the grids as the run showed them: a change there would
+    # silently retrain them on another view (or flip the side convention midway)
+    diff = view_differences(base.env, cfg.env, (OBS_KEY, cfg.safety.obs_key))
+    if diff:
+        raise ValueError(f"on resume the grids the networks read cannot change (saved vs now: {diff}); drop those "
+                         "env overrides, or start a new run from this one's weights with init_from=<run folder>")
     k = len(list(run_dir.glob("resume_*.yaml"))) + 1
     runs.atomic_write_text(run_dir / f"resume_{k}.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     runs.capture_git(run_dir)  # overwrites git.txt/git.diff with the code that continues the run

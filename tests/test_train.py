@@ -187,6 +187,12 @@ def test_resume_continues_from_last_checkpoint(smoke_run):
     assert steps[: len(first_steps)] == first_steps and steps[-1] == target  # appended, not restarted
     assert (run_dir / "resume_1.yaml").is_file()
     assert f"total_frames: {before['frames']}" in (run_dir / "config.yaml").read_text()
+    # what the networks read cannot change midway: refused before anything is written
+    cfg = _compose("+experiment=smoke", f"resume={run_dir}")
+    for o in ("env.mirror_left=true", "env.surface_stride=3", "env.obs_cell=2.0"):
+        with pytest.raises(ValueError, match="grids the networks read cannot change.*" + o.split(".")[1].split("=")[0]):
+            prepare_run(cfg, run_dir, overrides=[o])
+    assert not (run_dir / "resume_2.yaml").exists()
 
 
 def test_corrupt_or_incompatible_checkpoint_fails_clearly(smoke_run, tmp_path):

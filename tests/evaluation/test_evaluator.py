@@ -117,6 +117,8 @@ def test_bad_input(run, tmp_path):
         ev.evaluate_agent(loaded, episodes=2, env_overrides={"mirror_left": True})
     with pytest.raises(runs.CheckpointError, match=r"policy reads 'observation' .*'obs_center'"):
         ev.evaluate_agent(loaded, episodes=2, env_overrides={"obs_center": [0.0, 0.0, 0.0]})
+    with pytest.raises(runs.CheckpointError, match=r"policy reads 'observation' .*'surface_stride'"):  # other density
+        ev.evaluate_agent(loaded, episodes=2, env_overrides={"surface_stride": 5})
     state = runs.load_checkpoint(run)
     state["modules"] = {k: v for k, v in state["modules"].items() if "ensemble" not in k}
     runs.save_checkpoint(tmp_path, "last", state)
