@@ -45,7 +45,7 @@ from psp.evaluation.evaluator import (
     check_env_grids,
     make_eval_env,
 )
-from psp.evaluation.tables import _fmt, _table
+from psp.evaluation.tables import fmt_cell, markdown_grid
 from psp.models.safety import SafetyFilter
 from psp.objectives.pose_states import GSPoseStates
 from psp.sim.motion import FORWARD, REGION_CORTICAL
@@ -178,8 +178,8 @@ def markdown_table(rows: Sequence[dict], label: str = "checkpoint") -> str:
     (nan as "–", like the evaluation tables)."""
     def cell(value, digits: int | None) -> str:
         if digits is not None:
-            return _fmt(value, digits)
+            return fmt_cell(value, digits)
         return f"{value:g}" if isinstance(value, float) else str(value)
 
     body = [[str(r[label])] + [cell(r[k], d) for _, k, d in COLUMNS] for r in rows]
-    return _table([label] + [c[0] for c in COLUMNS], body)
+    return markdown_grid([label] + [c[0] for c in COLUMNS], body)

@@ -172,7 +172,8 @@ def read_csv(path: str | Path) -> list[dict]:
 # --- markdown -------------------------------------------------------------------------------
 
 
-def _fmt(value, digits: int = 1) -> str:
+def fmt_cell(value, digits: int = 1) -> str:
+    """A table cell: ``digits`` decimals, "–" for a missing or nan value, strings as they are."""
     if value is None or value == "" or (isinstance(value, float) and math.isnan(value)):
         return "–"
     if isinstance(value, str):
@@ -180,7 +181,8 @@ def _fmt(value, digits: int = 1) -> str:
     return f"{value:.{digits}f}"
 
 
-def _table(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+def markdown_grid(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+    """A markdown table of the header and rows of cell strings."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in body]
     return "\n".join(lines) + "\n"
@@ -208,11 +210,11 @@ def table2_markdown(summary: Sequence[Mapping]) -> str:
     for key in order:
         wo, wf = cells[key].get("without_filter", {}), cells[key].get("with_filter", {})
         any_row = wo or wf
-        body.append([key[0], key[2], _fmt(wo.get("safe_rate_pct")), _fmt(wf.get("safe_rate_pct")),
-                     _fmt(wo.get("penetration_mm")), _fmt(wf.get("penetration_mm")),
-                     _fmt(any_row.get("ideal_penetration_mm")), _fmt(wo.get("damage_mm")),
-                     _fmt(wf.get("damage_mm")), _fmt(any_row.get("ideal_damage_mm"))])
-    return _table(header, body)
+        body.append([key[0], key[2], fmt_cell(wo.get("safe_rate_pct")), fmt_cell(wf.get("safe_rate_pct")),
+                     fmt_cell(wo.get("penetration_mm")), fmt_cell(wf.get("penetration_mm")),
+                     fmt_cell(any_row.get("ideal_penetration_mm")), fmt_cell(wo.get("damage_mm")),
+                     fmt_cell(wf.get("damage_mm")), fmt_cell(any_row.get("ideal_damage_mm"))])
+    return markdown_grid(header, body)
 
 
 def details_markdown(summary: Sequence[Mapping]) -> str:
@@ -223,12 +225,12 @@ def details_markdown(summary: Sequence[Mapping]) -> str:
     body = []
     for r in summary:
         f = "with" if int(r["filter"] or 0) else "without"
-        body.append([_who(r), r["human"], f, _fmt(r["lmbda"], 2) if int(r["filter"] or 0) else "–",
-                     str(int(r["episodes"])), _fmt(r["penetration_gs_pct"]), _fmt(r["angle_rad"], 3),
-                     _fmt(r["entry_distance_mm"]), _fmt(r["placed_pct"]),
-                     *(_fmt(r[f"grade_{g}_pct"]) for g in GRADES),
-                     _fmt(r["intervention_rate_pct"]), _fmt(r["episode_cost"], 2)])
-    return _table(header, body)
+        body.append([_who(r), r["human"], f, fmt_cell(r["lmbda"], 2) if int(r["filter"] or 0) else "–",
+                     str(int(r["episodes"])), fmt_cell(r["penetration_gs_pct"]), fmt_cell(r["angle_rad"], 3),
+                     fmt_cell(r["entry_distance_mm"]), fmt_cell(r["placed_pct"]),
+                     *(fmt_cell(r[f"grade_{g}_pct"]) for g in GRADES),
+                     fmt_cell(r["intervention_rate_pct"]), fmt_cell(r["episode_cost"], 2)])
+    return markdown_grid(header, body)
 
 
 def tradeoff_rows(summary: Sequence[Mapping]) -> list[Mapping]:
@@ -244,15 +246,15 @@ def tradeoff_markdown(summary: Sequence[Mapping]) -> str:
     body = []
     for r in summary:
         if r["role"] == "without_filter":
-            body.append([r["human"], "no filter", "–", _fmt(r["safe_rate_pct"]), _fmt(r["penetration_mm"]),
-                         _fmt(r["penetration_gs_pct"]), _fmt(r["damage_mm"]), "–", _fmt(r["episode_cost"], 2),
-                         _fmt(r["grade_A_pct"]), _fmt(r["grade_E_pct"])])
+            body.append([r["human"], "no filter", "–", fmt_cell(r["safe_rate_pct"]), fmt_cell(r["penetration_mm"]),
+                         fmt_cell(r["penetration_gs_pct"]), fmt_cell(r["damage_mm"]), "–", fmt_cell(r["episode_cost"], 2),
+                         fmt_cell(r["grade_A_pct"]), fmt_cell(r["grade_E_pct"])])
     for r in tradeoff_rows(summary):
-        body.append([r["human"], _fmt(r["lmbda"], 2), str(r["margin"]), _fmt(r["safe_rate_pct"]),
-                     _fmt(r["penetration_mm"]), _fmt(r["penetration_gs_pct"]), _fmt(r["damage_mm"]),
-                     _fmt(r["intervention_rate_pct"]), _fmt(r["episode_cost"], 2), _fmt(r["grade_A_pct"]),
-                     _fmt(r["grade_E_pct"])])
-    return _table(header, body)
+        body.append([r["human"], fmt_cell(r["lmbda"], 2), str(r["margin"]), fmt_cell(r["safe_rate_pct"]),
+                     fmt_cell(r["penetration_mm"]), fmt_cell(r["penetration_gs_pct"]), fmt_cell(r["damage_mm"]),
+                     fmt_cell(r["intervention_rate_pct"]), fmt_cell(r["episode_cost"], 2), fmt_cell(r["grade_A_pct"]),
+                     fmt_cell(r["grade_E_pct"])])
+    return markdown_grid(header, body)
 
 
 def pedicle_markdown(episodes: Sequence[Mapping]) -> str:
@@ -271,10 +273,10 @@ def pedicle_markdown(episodes: Sequence[Mapping]) -> str:
         rows = groups[key]
         n = len(rows)
         body.append([key[0], key[2], key[3], key[4], key[5], str(n),
-                     _fmt(100.0 * sum(int(r["safe"]) for r in rows) / n),
-                     _fmt(_mean([float(r["penetration_gs_pct"]) for r in rows])),
-                     _fmt(100.0 * sum(float(r["penetration_mm"]) <= 0.0 for r in rows) / n)])
-    return _table(header, body)
+                     fmt_cell(100.0 * sum(int(r["safe"]) for r in rows) / n),
+                     fmt_cell(_mean([float(r["penetration_gs_pct"]) for r in rows])),
+                     fmt_cell(100.0 * sum(float(r["penetration_mm"]) <= 0.0 for r in rows) / n)])
+    return markdown_grid(header, body)
 
 
 def results_markdown(summary: Sequence[Mapping], title: str = "Evaluation", notes: Sequence[str] = (),
