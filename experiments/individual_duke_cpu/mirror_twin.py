@@ -10,13 +10,18 @@ pedicle is narrower than the right, the twin is further from its wall; a mirrore
 ensemble cannot tell from the right one is then predicted with the right one's l_safe.
 
     python experiments/individual_duke_cpu/mirror_twin.py runs/<run>/checkpoints/last.pt --seed 2000 \
-        [--episodes 200] [--lmbda 1] [--draws 64]
+        [--episodes 200] [--lmbda 1] [--draws 64] [--states-from runs/<other>/checkpoints/last.pt]
+
+--states-from takes the unsafe states from the other checkpoint's episodes (its own filter; the
+"ensemble in the episode" column is then its ensemble) and scores them with CHECKPOINT's ensemble:
+a new filter put to the poses an old one let through.
 """
 import argparse
 
 import torch
 from episodes import evaluate_episodes, first_unsafe_steps
 
+from psp.evaluation import load_agent
 from psp.evaluation.evaluator import make_eval_env
 from psp.sim.frames import axis_angle
 
@@ -26,9 +31,12 @@ ap.add_argument("--seed", type=int, default=2000)
 ap.add_argument("--episodes", type=int, default=200)
 ap.add_argument("--lmbda", type=float, default=None)
 ap.add_argument("--draws", type=int, default=64, help="surface-noise draws per state")
+ap.add_argument("--states-from", default=None, help="checkpoint whose episodes give the unsafe states (default: CHECKPOINT)")
 args = ap.parse_args()
 safety = {"margin_mode": "forward_step", "margin": 0.5, "lmbda": args.lmbda}
-loaded, inst, ro = evaluate_episodes(args.checkpoint, args.episodes, args.seed, safety)
+loaded, inst, ro = evaluate_episodes(args.states_from or args.checkpoint, args.episodes, args.seed, safety)
+if args.states_from:
+    loaded = load_agent(args.checkpoint, safety=safety)
 M = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
 D = torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64))
 
@@ -57,8 +65,9 @@ for ep, t in first_unsafe_steps(ro):
     cases.append((ep, t, i, j, p, R, e_j + Q @ M @ (p - e_i), Q @ M @ R @ D, float(ro["safe_distance"][ep, t, 0]),
                   float(ro["safety_mean"][ep, t, 0]), float(ro["safety_std"][ep, t, 0])))
 
-print(f"{args.checkpoint} seed {args.seed}: {len(cases)} unsafe episodes with an unsafe step; {args.draws} surface-noise "
-      "draws per state")
+src = f" (states from {args.states_from}'s episodes)" if args.states_from else ""
+print(f"{args.checkpoint}{src} seed {args.seed}: {len(cases)} unsafe episodes with an unsafe step; {args.draws} "
+      "surface-noise draws per state")
 filt = loaded.agent.filter
 print(f"| episode | t | state | true l_safe mm | ensemble in the episode | mean over draws (min-max) | spread | "
       f"draws stopped at lambda {filt.lmbda:g} (%) |")
