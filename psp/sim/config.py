@@ -208,6 +208,8 @@ class SimConfig:
             problems.append(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
         if problems:
             raise ValueError("invalid SimConfig: " + "; ".join(problems))
+        if self.fine_surface_stride == self.surface_stride:
+            self.fine_surface_stride = None  # the same points: one spelling, so VIEW_KEYS compare views, not spellings
 
     def to_dict(self) -> dict:
         return asdict(self)

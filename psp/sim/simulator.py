@@ -192,7 +192,7 @@ class Simulator:
         self._ordinal = torch.from_numpy(ordinal)
         self.record_bytes = record_bytes(self.num_preserve)
         centers, skin, skin_offset, surf, extra = [], [], [0], [], []
-        dense = cfg.fine_surface_stride not in (None, cfg.surface_stride)
+        dense = cfg.fine_surface_stride is not None  # SimConfig stores the same stride as None
         for g in grids:
             lab = g.labels
             bone = (lab == CORTICAL) | (lab == CANCELLOUS)

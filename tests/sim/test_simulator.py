@@ -324,6 +324,7 @@ def test_denser_fine_view_worked_by_hand():
             assert torch.equal(o["observation_fine"] >= 2, (o["observation_fine"] >= 2) | (o["observation"] == 2))
     # same stride twice = the option off: same layout, same random stream, same outputs
     same = Simulator(inst, SimConfig(**kw, fine_surface_stride=2))
+    assert same.config.fine_surface_stride is None  # stored as off, so view checks see one view
     for a, b in zip(rollout(same, 3, n=4, steps=3)[1], rollout(plain, 3, n=4, steps=3)[1], strict=True):
         assert all(torch.equal(a[k], b[k]) for k in ("observation", "observation_fine"))
     for bad in (3, 0, True, 1.0):
