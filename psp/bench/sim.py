@@ -1,7 +1,9 @@
 """Simulator benchmark: ``python -m psp.bench sim [--quick] [--json]``.
 
 Rows: the batched simulator at each batch size (1, 64, 1024, 4096 on CPU; + 8192 on CUDA)
-with the observation off, the CPU preset's and the paper preset's, and the numpy reference
+with the observation off, the CPU preset's and the paper preset's (``--obs``; also
+``cpu_counts`` / ``cpu_counts_dense``: the CPU preset plus the safety ensemble's counting view
+at the actor's point stride / at every surface column), and the numpy reference
 (one drill) in the same run, each batched row once per cylinder kernel (``--kernels``: the
 fused C kernel and the torch one, side by side). Columns: impl, kernel, device, batch, obs, steps_per_s (drill-steps per
 second of wall time; steps_per_cpu_s per second of the process's CPU time), bytes_per_env (simulator state per drill, observation excluded: pose,
@@ -31,6 +33,13 @@ from psp.sim.reference import ReferenceSim
 
 CONF = Path(__file__).resolve().parents[2] / "conf" / "env"
 OBS_PRESETS = ("off", "cpu", "paper")
+#: the CPU preset plus a second, counting view over the actor's box for the safety ensemble
+#: (docs/simulator.md "Fine view"), at the actor's point stride and at every column (4x the points)
+FINE_VARIANTS = {
+    "cpu_counts": dict(fine_obs_shape=(32, 32, 16), fine_obs_cell=4.0, fine_obs_center=(48.0, 0.0, 0.0),
+                       fine_obs_counts=True),
+}
+FINE_VARIANTS["cpu_counts_dense"] = dict(FINE_VARIANTS["cpu_counts"], fine_surface_stride=1)
 
 
 def preset_config(obs: str, **overrides) -> SimConfig:
@@ -42,6 +51,7 @@ def preset_config(obs: str, **overrides) -> SimConfig:
         base.update(yaml.safe_load((CONF / "paper.yaml").read_text()))
     base.pop("_target_", None)
     base["observation"] = obs != "off"
+    base.update(FINE_VARIANTS.get(obs, {}))
     base.update(overrides)
     return SimConfig(**base)
 
@@ -120,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--levels", nargs="+", default=None)
     ap.add_argument("--spacing", type=float, default=1.0, help="simulation grid spacing, mm")
     ap.add_argument("--batches", nargs="+", type=int, default=None)
-    ap.add_argument("--obs", nargs="+", default=list(OBS_PRESETS), choices=OBS_PRESETS)
+    ap.add_argument("--obs", nargs="+", default=list(OBS_PRESETS), choices=[*OBS_PRESETS, *FINE_VARIANTS],
+                    help="observation presets; cpu_counts / cpu_counts_dense add the ensemble's counting view "
+                         "(actor's stride / every column)")
     ap.add_argument("--steps", type=int, default=None, help="timed steps per row")
     ap.add_argument("--warmup", type=int, default=None, help="untimed steps first")
     ap.add_argument("--reference-steps", type=int, default=None)
@@ -147,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append(bench_batched(instances, obs, b, dev, steps, warmup, kern))
                     if not args.json:
                         print(table(rows[-1:]).splitlines()[-1], flush=True)
-    for obs in [o for o in args.obs if o != "paper"]:
+    for obs in [o for o in args.obs if o in ("off", "cpu")]:  # the reference has the actor's view only
         rows.append(bench_reference(instances, obs, args.reference_steps or (1 if args.quick else 3)))
     if args.json:
         print(json.dumps(rows, indent=1))

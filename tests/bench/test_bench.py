@@ -19,6 +19,24 @@ def test_sim_benchmark_rows(capsys):
     assert rows[-1]["impl"] == "reference"
 
 
+def test_sim_benchmark_fine_view_rows(capsys):
+    """The counting-view variants run; the dense one carries the fine view's extra points (about 3x
+    the actor's, 12 bytes each) in its state."""
+    argv = ["sim", "--quick", "--json", "--batches", "2", "--obs", "cpu_counts", "cpu_counts_dense", "--steps", "1",
+            "--warmup", "1", "--kernels", "torch"]
+    assert bench_main(argv) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["obs"] for r in rows] == ["cpu_counts", "cpu_counts_dense"]  # no reference rows for them
+    sparse, dense = (r["bytes_per_env"] for r in rows)
+    from psp.anatomy.library import build_instances
+    from psp.bench.sim import preset_config
+    from psp.sim import Simulator
+
+    sim = Simulator(build_instances(["Duke"], levels=["L3"], spacing=1.0), preset_config("cpu_counts_dense"))
+    extra = sim._surface.shape[1] - sim.view_points  # the fine view's own points: about 3x the actor's
+    assert extra > 2.5 * sim.view_points and dense - sparse == 12 * extra  # 3 float32 per point
+
+
 def test_unknown_benchmark_is_refused(capsys):
     assert bench_main(["simulator"]) == 2
     assert "unknown benchmark 'simulator'" in capsys.readouterr().err
