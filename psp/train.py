@@ -60,10 +60,9 @@ def view_differences(theirs: Any, ours: Any, keys: Sequence[str] = (OBS_KEY,)) -
     """{env key: (theirs, ours)} where two env config nodes show the grids ``keys`` otherwise
     (psp.sim.config.VIEW_KEYS: box, cells, side convention, point strides)."""
     from psp.envs.factory import sim_config
-    from psp.sim.config import VIEW_KEYS
+    from psp.sim.config import view_differences as differ
 
-    names = tuple(dict.fromkeys(f for k in keys if k in VIEW_KEYS for f in VIEW_KEYS[k]))
-    return sim_config(theirs).differences(sim_config(ours), names)
+    return differ(sim_config(theirs), sim_config(ours), keys)
 
 
 def typed(cfg: DictConfig | dict) -> DictConfig:

@@ -45,7 +45,7 @@ from psp.evaluation.tables import (
     summarize,
     to_csv,
 )
-from psp.sim.config import VIEW_KEYS
+from psp.sim.config import VIEW_KEYS, view_differences
 
 log = logging.getLogger("psp.evaluate")
 
@@ -294,7 +294,7 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             f"the evaluation env gives {list(shape)}: evaluate with the run's own env config "
             "(drop env.obs_shape / env.obs_cell overrides)"
         )
-    diff = _sim_config(loaded.config).differences(env.config, VIEW_KEYS["observation"][1:])
+    diff = view_differences(_sim_config(loaded.config), env.config, ("observation",), shapes=False)
     if diff:
         raise runs.CheckpointError(f"checkpoint {loaded.checkpoint}'s policy reads 'observation' with other cells, "
                                    f"centre or side convention than it was trained on (trained vs evaluation env: "
@@ -311,7 +311,7 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
             raise runs.CheckpointError(f"{who} grids of {list(want)} cells, the evaluation env gives "
                                        f"{list(got) if got else 'none'}: {hint}")
         if key in VIEW_KEYS:  # the same cells can cover another box: compare cell size and centre too
-            diff = _sim_config(owner.config).differences(env.config, VIEW_KEYS[key][1:])
+            diff = view_differences(_sim_config(owner.config), env.config, (key,), shapes=False)
             if diff:
                 raise runs.CheckpointError(f"{who} with other cells, centre or side convention than it was trained on (trained vs "
                                            f"evaluation env: {diff}): {hint}")

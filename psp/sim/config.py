@@ -39,6 +39,14 @@ VIEW_KEYS: dict[str, tuple[str, ...]] = {
 }
 
 
+def view_differences(theirs: SimConfig, ours: SimConfig, keys: Sequence[str] = ("observation",),
+                     shapes: bool = True) -> dict[str, tuple]:
+    """{field: (theirs, ours)} where two configs show the grids ``keys`` otherwise (``VIEW_KEYS``);
+    ``shapes=False`` leaves out each view's cell counts (its first field) for a caller that checks them itself."""
+    names = tuple(dict.fromkeys(f for k in keys if k in VIEW_KEYS for f in VIEW_KEYS[k][0 if shapes else 1:]))
+    return theirs.differences(ours, names)
+
+
 def _table(rows: Sequence[Sequence[float]]) -> list[list[float]]:
     return [list(r) for r in rows]
 
