@@ -62,5 +62,5 @@ start_tilt_deg: [0.0, 20.0]    # from straight anterior, uniform azimuth
 max_scale: 1.1
 chunk: 8
 compile: false
-kernel: auto    # auto | native (fused C, CPU) | torch: the cylinder kernel; identical results
+kernel: auto    # auto | native (C, CPU) | torch: the cylinder pass and observation kernels; identical results
 kernel_threads: 0   # native kernel threads; 0 = torch.get_num_threads() (the run's num_threads)

@@ -4,7 +4,7 @@ Rows: the batched simulator at each batch size (1, 64, 1024, 4096 on CPU; + 8192
 with the observation off, the CPU preset's and the paper preset's (``--obs``; also
 ``cpu_counts`` / ``cpu_counts_dense``: the CPU preset plus the safety ensemble's counting view
 at the actor's point stride / at every surface column), and the numpy reference
-(one drill) in the same run, each batched row once per cylinder kernel (``--kernels``: the
+(one drill) in the same run, each batched row once per kernel (``--kernels``: the
 fused C kernel and the torch one, side by side). Columns: impl, kernel, device, batch, obs, steps_per_s (drill-steps per
 second of wall time; steps_per_cpu_s per second of the process's CPU time), bytes_per_env (simulator state per drill, observation excluded: pose,
 scalars, the bit-packed damage record, the episode's noisy surface points), plus obs_bytes
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference-steps", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--kernels", nargs="+", default=["native", "torch"], choices=["native", "torch"],
-                    help="cylinder kernels to compare (SimConfig.kernel; native runs on the CPU only)")
+                    help="kernels to compare, cylinder pass and observation (SimConfig.kernel; native runs on the CPU only)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     from psp.anatomy.library import build_instances

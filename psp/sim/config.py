@@ -131,10 +131,10 @@ class SimConfig:
     max_scale: float = 1.1  # largest per-axis anatomy scale a reset may use (sizes the slice window)
     chunk: int = 8  # drills per chunk of the cylinder kernel: 8 fits a CPU core's cache, use ~512 on a GPU (no effect on results)
     compile: bool = False  # torch.compile the cylinder kernel (faster after a one-off compile)
-    # cylinder kernel: "auto" (the fused C kernel on CPU when a compiler is there, else torch),
-    # "native" (the C kernel, CPU only, error when it cannot be built) or "torch"; same results
+    # cylinder pass and observation grid: "auto" (the C kernels on CPU when a compiler is there,
+    # else torch), "native" (the C kernels, CPU only, error when they cannot be built) or "torch"; same results
     kernel: str = "auto"
-    # threads of the native kernel (drills split in blocks; results do not depend on it);
+    # threads of the native kernels (drills split in blocks; results do not depend on it);
     # 0 = torch.get_num_threads() at each step, so the process's thread setting applies
     kernel_threads: int = 0
 

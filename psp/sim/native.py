@@ -1,11 +1,12 @@
-"""The fused CPU cylinder kernel (``native_kernel.c``), compiled on first use and called via ctypes.
+"""The fused CPU kernels (``native_kernel.c``), compiled on first use and called via ctypes.
 
-``SimConfig.kernel`` picks the implementation of the cylinder pass:
+``SimConfig.kernel`` picks the implementation of the cylinder pass and of the observation grid:
 
 - ``"torch"``: ``psp.sim.kernel`` (eager torch, or ``torch.compile``-d with ``compile: true``);
   runs on any device.
-- ``"native"``: the C kernel, CPU tensors only; one loop per sample instead of ~30 tensor
-  passes (bit-identical results, tests/sim/test_native.py). Needs a C compiler (``$CC``, else
+- ``"native"``: the C kernels, CPU tensors only; for the cylinder one loop per sample instead
+  of ~30 tensor passes, for the observation one pass over each drill's points instead of ~15
+  (bit-identical results, tests/sim/test_native.py). Needs a C compiler (``$CC``, else
   ``cc``/``gcc``); an error says so when there is none.
 - ``"auto"`` (default): native on CPU when it compiles, else torch (with one warning).
 
@@ -30,10 +31,12 @@ from pathlib import Path
 import torch
 
 from psp.anatomy.labels import CANCELLOUS, CORTICAL, NOGO, PRESERVE
+from psp.sim.observation import DRILL, SURFACE, DrillCells
 
 _SOURCE = Path(__file__).with_name("native_kernel.c")
 _FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared", "-std=c99", "-pthread",
-          f"-DL_CORTICAL={CORTICAL}", f"-DL_CANCELLOUS={CANCELLOUS}", f"-DL_NOGO={NOGO}", f"-DL_PRESERVE={PRESERVE}"]
+          f"-DL_CORTICAL={CORTICAL}", f"-DL_CANCELLOUS={CANCELLOUS}", f"-DL_NOGO={NOGO}", f"-DL_PRESERVE={PRESERVE}",
+          f"-DOBS_DRILL={DRILL}", f"-DOBS_SURFACE={SURFACE}"]
 _lib: ctypes.CDLL | None = None
 _failure: str | None = None
 
@@ -91,6 +94,7 @@ def load() -> ctypes.CDLL:
             _build(path)
         lib = ctypes.CDLL(str(path))  # its name hashes the source and flags: never a stale build
         lib.psp_cylinder.restype = None
+        lib.psp_rasterize.restype = None
     except (NativeKernelError, OSError) as e:
         _failure = str(e)
         raise NativeKernelError(_failure) from e
@@ -105,7 +109,7 @@ def available() -> bool:
         return True
     except NativeKernelError as e:
         if not getattr(available, "_warned", False):
-            warnings.warn(f"native cylinder kernel unavailable, using the torch kernel: {e}", stacklevel=2)
+            warnings.warn(f"native kernels unavailable, using the torch kernels: {e}", stacklevel=2)
             available._warned = True
         return False
 
@@ -159,3 +163,33 @@ def cylinder_pass(flat: torch.Tensor, ordinal: torch.Tensor, record: torch.Tenso
         _ptr(nogo, torch.int32), _ptr(bone, torch.int32), _ptr(can, torch.int32), _ptr(new, i64),
         _ptr(ib, torch.int32), ctypes.c_int32(int(threads)))
     return nogo, bone, can, new, ib
+
+
+def rasterize(q: torch.Tensor, radius: torch.Tensor, cells: DrillCells, counts: bool = False,
+              threads: int = 1) -> torch.Tensor:
+    """``psp.sim.observation.rasterize`` from the points already in B, in one pass per drill.
+
+    Args:
+        q: float[N, M, 3] points in B (``drill_frame``); rows may be a slice of a longer point
+            tensor (q[:, :m] of a contiguous [N, M', 3]), read in place.
+        radius: float[N] d/2.  cells: the box.  counts: as in ``rasterize``.
+        threads: drills split over this many threads (the result does not depend on it).
+    Returns:
+        uint8[N, X, Y, Z], bit-identical to ``psp.sim.observation.rasterize``.
+    """
+    lib = load()
+    n, m = q.shape[0], q.shape[1]
+    if q.device.type != "cpu":
+        raise TypeError(f"native kernel wants CPU points, got them on {q.device}")
+    if q.dtype != torch.float32 or q.stride(2) != 1 or q.stride(1) != 3:  # rows of 3 floats, any row stride
+        q = q.to(torch.float32).contiguous()
+    X, Y, Z = cells.shape
+    obs = torch.empty(n, X, Y, Z, dtype=torch.uint8)
+    lower, dist, hit = cells.lower.contiguous(), cells.dist_yz.contiguous(), cells.x_hit.to(torch.uint8).contiguous()
+    radius = radius.to(torch.float32).contiguous()
+    lib.psp_rasterize(
+        ctypes.c_void_p(q.data_ptr()), ctypes.c_int64(n),
+        ctypes.c_int64(q.stride(0)), ctypes.c_int64(m), _ptr(lower, torch.float32), ctypes.c_double(cells.cell),
+        ctypes.c_int64(X), ctypes.c_int64(Y), ctypes.c_int64(Z), _ptr(dist, torch.float32), _ptr(hit, torch.uint8),
+        _ptr(radius, torch.float32), ctypes.c_int32(int(counts)), _ptr(obs, torch.uint8), ctypes.c_int32(int(threads)))
+    return obs

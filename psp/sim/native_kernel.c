@@ -1,4 +1,6 @@
-/* The cylinder pass of psp.sim.kernel fused into one loop per sample (CPU).
+/* The simulator's two hot loops in C (CPU): the cylinder pass of psp.sim.kernel fused into one
+ * loop per sample (psp_cylinder), and the observation grid of psp.sim.observation.rasterize in
+ * one pass over each drill's points (psp_rasterize, at the end of this file).
  *
  * Same maths, same float32 operations in the same order as ahead_pass + drill_pass, so the
  * counts and the damage record are bit-identical to the torch path (tests/sim/test_native.py).
@@ -27,6 +29,10 @@
 #if !defined(L_CORTICAL) || !defined(L_CANCELLOUS) || !defined(L_NOGO) || !defined(L_PRESERVE)
 #error "build through psp.sim.native, which defines the label values"
 #endif
+/* observation cell values: from psp.sim.observation (-DOBS_DRILL=... -DOBS_SURFACE=...) */
+#if !defined(OBS_DRILL) || !defined(OBS_SURFACE)
+#error "build through psp.sim.native, which defines the observation values"
+#endif
 
 /* Everything one call needs; drills [lo, hi) of it are independent (own outputs, own record row). */
 typedef struct {
@@ -36,10 +42,10 @@ typedef struct {
     const float *phase; const int64_t *shift;
     double drill_length; int64_t num_preserve, rim; double margin; const uint8_t *inner; int32_t damage;
     int32_t *nogo, *bone, *can; int64_t *new_damage; int32_t *inner_bone;
-    int64_t lo, hi;
 } job_t;
 
-static void drill_range(const job_t *q) {
+static void drill_range(const void *ctx, int64_t lo, int64_t hi) {
+    const job_t *q = (const job_t *)ctx;
     const uint8_t *flat = q->flat; const int32_t *ordinal = q->ordinal; uint8_t *record = q->record;
     const int64_t bytes_per = q->bytes_per, P = q->P, C = q->C, KA = q->KA, SB = q->SB, rim = q->rim;
     const int64_t num_preserve = q->num_preserve;
@@ -52,7 +58,7 @@ static void drill_range(const job_t *q) {
     int64_t *new_damage = q->new_damage;
     const float hf = (float)h;
     const int64_t J = KA + SB;
-    for (int64_t d = q->lo; d < q->hi; ++d) {
+    for (int64_t d = lo; d < hi; ++d) {
         const float *tv = tip_v + 3 * d, *ex = fx + 3 * d, *ey = fy + 3 * d, *ez = fz + 3 * d;
         const float *tb = to_b + 9 * d; /* row-major [3][3]: tb[3 * b + a] = to_b[b][a] */
         const float r = radius[d], r2 = r * r;
@@ -140,12 +146,40 @@ static void drill_range(const job_t *q) {
     }
 }
 
-static void *drill_worker(void *q) {
-    drill_range((const job_t *)q);
+/* Drills [0, n) in contiguous blocks over up to `threads` threads, the last block on the calling
+ * thread; a thread that cannot be started leaves its block to the caller, so the result never
+ * depends on the threads (each drill writes only its own outputs). */
+typedef void (*range_fn)(const void *ctx, int64_t lo, int64_t hi);
+typedef struct { range_fn fn; const void *ctx; int64_t lo, hi; } block_t;
+
+static void *block_worker(void *b) {
+    const block_t *x = (const block_t *)b;
+    x->fn(x->ctx, x->lo, x->hi);
     return 0;
 }
 
 #define MAX_THREADS 64
+
+static void parallel_for(range_fn fn, const void *ctx, int64_t n, int32_t threads) {
+    int64_t t = threads < 1 ? 1 : threads;
+    if (t > n) t = n;
+    if (t > MAX_THREADS) t = MAX_THREADS;
+    if (t <= 1) {
+        fn(ctx, 0, n);
+        return;
+    }
+    block_t blocks[MAX_THREADS];
+    pthread_t tid[MAX_THREADS];
+    int started[MAX_THREADS];
+    for (int64_t i = 0; i < t; ++i) {
+        blocks[i] = (block_t){fn, ctx, n * i / t, n * (i + 1) / t};
+        started[i] = i + 1 < t && pthread_create(&tid[i], 0, block_worker, &blocks[i]) == 0;
+    }
+    for (int64_t i = 0; i < t; ++i)
+        if (!started[i]) fn(ctx, blocks[i].lo, blocks[i].hi);
+    for (int64_t i = 0; i + 1 < t; ++i)
+        if (started[i]) pthread_join(tid[i], 0);
+}
 
 void psp_cylinder(const uint8_t *flat, const int32_t *ordinal, uint8_t *record, int64_t bytes_per,
                   int64_t n, const int64_t *rows, const float *tip_v, const float *fx, const float *fy,
@@ -154,29 +188,51 @@ void psp_cylinder(const uint8_t *flat, const int32_t *ordinal, uint8_t *record, 
                   int64_t SB, const float *phase, const int64_t *shift, double drill_length, int64_t num_preserve, int64_t rim, double margin,
                   const uint8_t *inner, int32_t damage, int32_t *nogo, int32_t *bone, int32_t *can,
                   int64_t *new_damage, int32_t *inner_bone, int32_t threads) {
-    const job_t base = {flat, ordinal, record, bytes_per, rows, tip_v, fx, fy, fz, to_b, radius, dims, offset,
-                        disks, P, C, h, KA, SB, phase, shift, drill_length, num_preserve, rim, margin, inner, damage,
-                        nogo, bone, can, new_damage, inner_bone, 0, n};
-    int64_t t = threads < 1 ? 1 : threads;
-    if (t > n) t = n;
-    if (t > MAX_THREADS) t = MAX_THREADS;
-    if (t <= 1) {
-        drill_range(&base);
-        return;
+    const job_t job = {flat, ordinal, record, bytes_per, rows, tip_v, fx, fy, fz, to_b, radius, dims, offset,
+                       disks, P, C, h, KA, SB, phase, shift, drill_length, num_preserve, rim, margin, inner, damage,
+                       nogo, bone, can, new_damage, inner_bone};
+    parallel_for(drill_range, &job, n, threads);
+}
+
+/* The observation grid of psp.sim.observation.rasterize in one pass per drill (CPU).
+ *
+ * Per drill n: obs[n] = DRILL where x_hit[x] and dist_yz[y, z] <= radius[n], else 0; then
+ * for each of its m points q (float32 in B, torch's transform, rows q_stride floats apart):
+ *   f_a = floorf((q_a - lower_a) / cell)            (float32, as torch's sub then div)
+ * and when 0 <= f_a < dims_a for all a, cell (f_0 Y + f_1) Z + f_2 becomes SURFACE, or with
+ * `counts` counts the point: SURFACE (2) for the first, + 1 for each further one, at most 255
+ * (= 1 + the number of points, capped). Bit-identical to the torch path (tests/sim/test_native.py). */
+typedef struct {
+    const float *q; int64_t q_stride, m; const float *lower; float cell; int64_t X, Y, Z;
+    const float *dist_yz; const uint8_t *x_hit; const float *radius; int32_t counts; uint8_t *obs;
+} raster_t;
+
+static void raster_range(const void *ctx, int64_t lo, int64_t hi) {
+    const raster_t *a = (const raster_t *)ctx;
+    const int64_t X = a->X, Y = a->Y, Z = a->Z, YZ = Y * Z, m = a->m;
+    const float l0 = a->lower[0], l1 = a->lower[1], l2 = a->lower[2], cell = a->cell;
+    const float fX = (float)X, fY = (float)Y, fZ = (float)Z;
+    for (int64_t n = lo; n < hi; ++n) {
+        uint8_t *o = a->obs + n * X * YZ;
+        const float r = a->radius[n];
+        for (int64_t x = 0; x < X; ++x)
+            for (int64_t yz = 0; yz < YZ; ++yz)
+                o[x * YZ + yz] = a->x_hit[x] && a->dist_yz[yz] <= r ? OBS_DRILL : 0;
+        const float *q = a->q + n * a->q_stride;
+        for (int64_t k = 0; k < m; ++k, q += 3) {
+            const float f0 = floorf((q[0] - l0) / cell), f1 = floorf((q[1] - l1) / cell),
+                        f2 = floorf((q[2] - l2) / cell);
+            if (!(f0 >= 0.0f && f0 < fX && f1 >= 0.0f && f1 < fY && f2 >= 0.0f && f2 < fZ)) continue;
+            uint8_t *c = o + ((int64_t)f0 * Y + (int64_t)f1) * Z + (int64_t)f2;
+            if (!a->counts) *c = OBS_SURFACE;
+            else *c = *c < OBS_SURFACE ? OBS_SURFACE : (*c < 255 ? (uint8_t)(*c + 1) : 255);
+        }
     }
-    /* contiguous blocks of drills, the last one on the calling thread; a thread that cannot be
-     * started leaves its block to the caller, so the result never depends on the threads */
-    job_t jobs[MAX_THREADS];
-    pthread_t tid[MAX_THREADS];
-    int started[MAX_THREADS];
-    for (int64_t i = 0; i < t; ++i) {
-        jobs[i] = base;
-        jobs[i].lo = n * i / t;
-        jobs[i].hi = n * (i + 1) / t;
-        started[i] = i + 1 < t && pthread_create(&tid[i], 0, drill_worker, &jobs[i]) == 0;
-    }
-    for (int64_t i = 0; i < t; ++i)
-        if (!started[i]) drill_range(&jobs[i]);
-    for (int64_t i = 0; i + 1 < t; ++i)
-        if (started[i]) pthread_join(tid[i], 0);
+}
+
+void psp_rasterize(const float *q, int64_t n, int64_t q_stride, int64_t m, const float *lower, double cell,
+                   int64_t X, int64_t Y, int64_t Z, const float *dist_yz, const uint8_t *x_hit,
+                   const float *radius, int32_t counts, uint8_t *obs, int32_t threads) {
+    const raster_t job = {q, q_stride, m, lower, (float)cell, X, Y, Z, dist_yz, x_hit, radius, counts, obs};
+    parallel_for(raster_range, &job, n, threads);
 }

@@ -285,7 +285,7 @@ class Simulator:
         return self
 
     def _pick_native(self) -> bool:
-        """Whether the fused C cylinder kernel runs (``SimConfig.kernel``; CPU only)."""
+        """Whether the C kernels run, cylinder pass and observation (``SimConfig.kernel``; CPU only)."""
         kind, cpu = self.config.kernel, self.device.type == "cpu"
         if kind == "native":
             if not cpu:
@@ -297,8 +297,11 @@ class Simulator:
 
     @property
     def kernel(self) -> str:
-        """The cylinder kernel in use: "native" or "torch" (``SimConfig.kernel`` resolved)."""
+        """The kernels in use: "native" or "torch" (``SimConfig.kernel`` resolved)."""
         return "native" if self._native else "torch"
+
+    def _kernel_threads(self) -> int:
+        return self.config.kernel_threads or torch.get_num_threads()
 
     @property
     def num_instances(self) -> int:
@@ -393,7 +396,7 @@ class Simulator:
                     nk, bk, cd, dd, ik = native.cylinder_pass(
                         self.bank.flat, self._ordinal, rec_flat, self.record_bytes, rows, *args, to_b[rows], r, dm,
                         off, disks, self.h, KA, SB, self.config.drill_length, self.num_preserve, rim, self._margin,
-                        inner, phase[rows], shift[rows], threads=self.config.kernel_threads or torch.get_num_threads())
+                        inner, phase[rows], shift[rows], threads=self._kernel_threads())
                 else:
                     ph, sh = phase[rows], shift[rows]
                     na, ba, ia = self._ahead_fn(self.bank.flat, *args, r, dm, off, disks, self.h, -KA, KA, ph, sh,
@@ -703,8 +706,10 @@ class Simulator:
         points = state.surface
         if not fine and points.shape[1] > self.view_points:  # the fine view's extra points are not the actor's
             points, q = points[:, : self.view_points], q[:, : self.view_points]
-        return rasterize(points, state.tip, state.rot, 0.5 * state.diameter, cells, q=q,
-                         counts=fine and self.config.fine_obs_counts)
+        counts = fine and self.config.fine_obs_counts
+        if self._native:
+            return native.rasterize(q, 0.5 * state.diameter, cells, counts=counts, threads=self._kernel_threads())
+        return rasterize(points, state.tip, state.rot, 0.5 * state.diameter, cells, q=q, counts=counts)
 
     def points_in_drill_frame(self, state: SimState) -> torch.Tensor:
         """float[N, M, 3]: the episode's surface points in B, q = R^T (p - tip); on a mirrored

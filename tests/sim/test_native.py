@@ -1,4 +1,4 @@
-"""The fused C cylinder kernel (psp.sim.native) against the torch kernel: bit-identical.
+"""The C kernels (psp.sim.native: cylinder pass, observation grid) against torch: bit-identical.
 
 Same rollouts (same seeds, same actions) through a simulator per kernel must give exactly the
 same outputs and the same damage records: the C file repeats torch's float32 operations in
@@ -85,6 +85,43 @@ def test_native_matches_torch_near_the_gold_standard(duke):
     _assert_same(*outs)
     out = outs[0][1][0]
     assert (~out["safe"]).any() and out["safe"].any()  # both sides of the boundary are exercised
+
+
+def test_native_observation_matches_torch_on_cell_faces():
+    """Points on the cells' faces and one float step either side, cells of 4, 3, 2.5 and 1.7 mm
+    (1 / cell inexact but for 4), both encodings, points read from a slice of a longer tensor,
+    3 threads: the same grid as psp.sim.observation.rasterize, byte for byte."""
+    from psp.sim.observation import DrillCells, rasterize
+
+    g = torch.Generator().manual_seed(0)
+    n, m = 37, 900
+    for cell in (4.0, 3.0, 2.5, 1.7):
+        cells = DrillCells((16, 12, 10), cell, (10.0, 1.0, -2.0), drill_length=60.0)
+        k = torch.randint(-2, 20, (n, m, 3), generator=g).float()  # faces, some outside the box
+        q = cells.lower + k * cell
+        jitter = (torch.rand(n, m, 3, generator=g) - 0.5) * 3 * cell
+        q = torch.where(torch.rand(n, m, 3, generator=g) < 0.3, q + jitter, q)
+        q = torch.nextafter(q, q + torch.randint(-1, 2, q.shape, generator=g).float())
+        longer = torch.cat([q, torch.zeros(n, 50, 3)], dim=1)  # the actor's leading slots of a fine view
+        radius = 6.0 * torch.rand(n, generator=g)
+        eye = torch.eye(3).expand(n, 3, 3)
+        for counts in (False, True):
+            ref = rasterize(q, torch.zeros(n, 3), eye, radius, cells, q=q, counts=counts)
+            got = native.rasterize(longer[:, :m], radius, cells, counts=counts, threads=3)
+            assert torch.equal(got, ref), (cell, counts, int((got != ref).sum()))
+            assert (ref == 1).any() and (ref >= 2).any()  # drill and surface cells are exercised
+        assert ref.max() >= 4  # several points in one cell
+
+
+def test_native_matches_torch_with_both_views(duke):
+    """The actor's view and a dense counting fine view (4x the points, mirror_left, rigid noise
+    offset): the same observations, step by step."""
+    sims = _pair(duke, fine_obs_shape=(16, 16, 8), fine_obs_cell=4.0, fine_obs_center=(24.0, 0.0, 0.0),
+                 fine_obs_counts=True, fine_surface_stride=1, mirror_left=True, surface_rigid_std=1.0)
+    res = _rollouts(sims, n=10, steps=25, seed=7)
+    _assert_same(*res)
+    out = res[0][1][-1]
+    assert (out["observation_fine"] > 2).any()  # cells with several points
 
 
 def test_kernel_setting_is_checked():
