@@ -141,6 +141,10 @@ class AlgoConfig:
 
     total_frames: int = 2_000_000  # env steps (all envs together) to collect
     time_limit_s: float | None = None  # stop collecting after this many seconds (then save + evaluate)
+    # stop collecting at this many frames (then save + evaluate; rounded up to whole batches)
+    # while the schedules still run over total_frames: the recipe's learning rate with a frame
+    # budget that does not depend on the machine's speed, as time_limit_s's does
+    stop_frames: int | None = None
     frames_per_batch: int = 4096  # env steps per collected batch (a multiple of the env's batch size)
     ppo_epochs: int = 4  # passes over each batch
     # first frames train only the critic and the safety ensemble (the actor keeps its initial,

@@ -407,6 +407,9 @@ class Trainer:
         self.env = make_env(cfg, self.instances, num_envs=self._num_envs(), seed=cfg.seed,
                             augment=self.protocol.augment)
         n_env = int(self.env.batch_size[0])
+        if a.stop_frames is not None and int(a.stop_frames) <= 0:
+            raise ValueError(f"algo.stop_frames={a.stop_frames} must be a positive number of frames "
+                             "(or null to run to algo.total_frames)")
         if a.frames_per_batch % n_env:
             raise ValueError(
                 f"algo.frames_per_batch={a.frames_per_batch} must be a multiple of the env's "
@@ -722,7 +725,9 @@ class Trainer:
     # -- the loop --
     def run(self) -> dict[str, float]:
         cfg, a = self.cfg, self.cfg.algo
-        remaining = int(a.total_frames) - self.frames
+        # algo.stop_frames ends collection early; the schedules still run over total_frames
+        end = int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
+        remaining = end - self.frames
         run_name = self.run_dir.name
         metrics_log = Metrics(self.run_dir, cfg, run_name)
         last: dict[str, float] = {}
@@ -737,7 +742,7 @@ class Trainer:
                 device=self.device,
                 auto_register_policy_transforms=False,
             )
-            bar = tqdm(total=int(a.total_frames), initial=self.frames, unit="frame", dynamic_ncols=True,
+            bar = tqdm(total=end, initial=self.frames, unit="frame", dynamic_ncols=True,
                        disable=not cfg.logger.progress_bar, desc=f"{self.protocol.name}:{self.protocol.tag}")
             t_collect = t_start = time.perf_counter()
             try:

@@ -26,7 +26,7 @@ from psp.evaluation.evaluator import (
     make_eval_env,
 )
 from psp.models import make_agent
-from psp.train import prepare_run, resolve_protocol, train, typed
+from psp.train import lr_factor, prepare_run, resolve_protocol, train, typed
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -99,9 +99,11 @@ def test_protocols_require_and_check_their_human():
     assert p.train_humans == p.eval_humans == ("Duke",) and not p.augment
 
 
-def test_start_curriculum_out_of_range_fails_at_start(tmp_path):
-    cfg = typed(_compose("+experiment=smoke", "algo.start_align=1.5"))
-    with pytest.raises(ValueError, match="algo.start_align"):
+@pytest.mark.parametrize("override, key", [("algo.start_align=1.5", "algo.start_align"),
+                                           ("algo.stop_frames=0", "algo.stop_frames")])
+def test_out_of_range_algo_values_fail_at_start(tmp_path, override, key):
+    cfg = typed(_compose("+experiment=smoke", override))
+    with pytest.raises(ValueError, match=key):
         train(cfg, tmp_path)
 
 
@@ -179,6 +181,17 @@ def test_resume_continues_from_last_checkpoint(smoke_run):
     before = runs.load_checkpoint(run_dir)
     first_steps = runs.read_metrics(run_dir)["train/reward"][0]
     target = 2 * before["frames"]
+    # first one batch (512 frames) of the longer schedule: algo.stop_frames ends collection there,
+    # the learning rate is the 4,096-frame schedule's (progress 2,048 / 4,096 for the batch's update)
+    stop = before["frames"] + 512
+    out = _run([f"resume={run_dir}", f"algo.total_frames={target}", f"algo.stop_frames={stop}", "logger.mode=disabled"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    mid = runs.load_checkpoint(run_dir)
+    assert mid["frames"] == stop and mid["batches"] == before["batches"] + 1
+    cfg = typed(mid["config"])
+    lr = cfg.algo.lr * lr_factor(cfg.algo.lr_schedule, before["frames"] / target, cfg.algo.lr_end_factor)
+    assert mid["optimizers"]["ppo"]["param_groups"][0]["lr"] == pytest.approx(lr)
+    assert lr != pytest.approx(cfg.algo.lr * lr_factor(cfg.algo.lr_schedule, before["frames"] / stop, cfg.algo.lr_end_factor))
     out = _run([f"resume={run_dir}", f"algo.total_frames={target}", "logger.mode=disabled"])
     assert out.returncode == 0, out.stderr[-3000:]
     after = runs.load_checkpoint(run_dir)
@@ -192,7 +205,7 @@ def test_resume_continues_from_last_checkpoint(smoke_run):
     for o in ("env.mirror_left=true", "env.surface_stride=3", "env.obs_cell=2.0"):
         with pytest.raises(ValueError, match="grids the networks read cannot change.*" + o.split(".")[1].split("=")[0]):
             prepare_run(cfg, run_dir, overrides=[o])
-    assert not (run_dir / "resume_2.yaml").exists()
+    assert not (run_dir / "resume_3.yaml").exists()
 
 
 def test_corrupt_or_incompatible_checkpoint_fails_clearly(smoke_run, tmp_path):

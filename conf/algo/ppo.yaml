@@ -1,6 +1,7 @@
 # PPO with GAE (torchrl ClipPPOLoss + GAE; keys under loss/gae are their keywords).
 total_frames: 2000000
 time_limit_s: null         # seconds; stop early (save + evaluate) when reached
+stop_frames: null          # frames; stop early (save + evaluate) there, the schedules still over total_frames
 frames_per_batch: 6400     # a multiple of env.num_envs; = num_envs x horizon (32 x 200) gives whole episodes
 ppo_epochs: 4
 actor_warmup_frames: 0     # frames that train only the critic + safety ensemble (actor frozen)
