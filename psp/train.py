@@ -869,12 +869,13 @@ def prepare_run(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -
     if resume_dir.resolve() != run_dir.resolve():
         raise ValueError(f"resume={cfg.resume} but the run folder is {run_dir}; leave hydra.run.dir unset on resume")
     base = OmegaConf.load(saved)
+    known = typed(base)  # + the schema's keys newer than the run (their defaults), e.g. algo.stop_frames
     dotlist = []
     for o in overrides:
         key = o.split("=", 1)[0].lstrip("+~")
         if key in ("resume",) or key.startswith("hydra.") or "=" not in o:
             continue
-        if o[0] in "+~" or OmegaConf.select(base, key, default="__missing__") == "__missing__":
+        if o[0] in "+~" or OmegaConf.select(known, key, default="__missing__") == "__missing__":
             raise ValueError(f"on resume only value overrides of existing keys apply; {o!r} is not one")
         if isinstance(OmegaConf.select(base, key), DictConfig):
             raise ValueError(f"on resume a config group cannot change ({o!r}); start a new run instead")

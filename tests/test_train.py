@@ -184,6 +184,10 @@ def test_resume_continues_from_last_checkpoint(smoke_run):
     # first one batch (512 frames) of the longer schedule: algo.stop_frames ends collection there,
     # the learning rate is the 4,096-frame schedule's (progress 2,048 / 4,096 for the batch's update)
     stop = before["frames"] + 512
+    # a run folder from before algo.stop_frames existed: the key is the schema's, so it applies
+    config = run_dir / "config.yaml"
+    config.write_text(config.read_text().replace("  stop_frames: null\n", ""))
+    assert "stop_frames" not in config.read_text()
     out = _run([f"resume={run_dir}", f"algo.total_frames={target}", f"algo.stop_frames={stop}", "logger.mode=disabled"])
     assert out.returncode == 0, out.stderr[-3000:]
     mid = runs.load_checkpoint(run_dir)
