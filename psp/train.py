@@ -403,13 +403,13 @@ class Trainer:
         random.seed(cfg.seed)
 
         a = cfg.algo
+        if a.stop_frames is not None and int(a.stop_frames) <= 0:  # before the anatomy and env are built
+            raise ValueError(f"algo.stop_frames={a.stop_frames} must be a positive number of frames "
+                             "(or null to run to algo.total_frames)")
         self.instances = build_instances(cfg.anatomy, self.protocol.train_humans)
         self.env = make_env(cfg, self.instances, num_envs=self._num_envs(), seed=cfg.seed,
                             augment=self.protocol.augment)
         n_env = int(self.env.batch_size[0])
-        if a.stop_frames is not None and int(a.stop_frames) <= 0:
-            raise ValueError(f"algo.stop_frames={a.stop_frames} must be a positive number of frames "
-                             "(or null to run to algo.total_frames)")
         if a.frames_per_batch % n_env:
             raise ValueError(
                 f"algo.frames_per_batch={a.frames_per_batch} must be a multiple of the env's "
@@ -875,9 +875,10 @@ def prepare_run(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -
         key = o.split("=", 1)[0].lstrip("+~")
         if key in ("resume",) or key.startswith("hydra.") or "=" not in o:
             continue
-        if o[0] in "+~" or OmegaConf.select(known, key, default="__missing__") == "__missing__":
+        value = OmegaConf.select(known, key, default="__missing__")
+        if o[0] in "+~" or value == "__missing__":
             raise ValueError(f"on resume only value overrides of existing keys apply; {o!r} is not one")
-        if isinstance(OmegaConf.select(base, key), DictConfig):
+        if isinstance(value, DictConfig):
             raise ValueError(f"on resume a config group cannot change ({o!r}); start a new run instead")
         dotlist.append(o)
     cfg = typed(OmegaConf.merge(base, OmegaConf.from_dotlist(dotlist), {"resume": str(resume_dir)}))

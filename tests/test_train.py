@@ -209,6 +209,8 @@ def test_resume_continues_from_last_checkpoint(smoke_run):
     for o in ("env.mirror_left=true", "env.surface_stride=3", "env.obs_cell=2.0"):
         with pytest.raises(ValueError, match="grids the networks read cannot change.*" + o.split(".")[1].split("=")[0]):
             prepare_run(cfg, run_dir, overrides=[o])
+    with pytest.raises(ValueError, match="config group cannot change"):
+        prepare_run(cfg, run_dir, overrides=["algo=ppo"])
     assert not (run_dir / "resume_3.yaml").exists()
 
 
