@@ -57,6 +57,7 @@ pose's finiteness are checked in ``_step`` (one reduction and one host sync per 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -67,6 +68,7 @@ from psp.core.instance import Instance
 from psp.sim import InstanceSampler, SimConfig, SimState, Simulator, World
 from psp.sim.motion import NUM_ACTIONS, REGION_NAMES
 from psp.sim.observation import FINE_OBS_KEY
+from psp.sim.state import tensor_fields
 
 PRIVILEGED_KEY = "privileged"
 PRIVILEGED_KEYS: tuple[str, ...] = ("tip", "rot", "gs_entry", "gs_exit", "gs_direction")
@@ -346,6 +348,28 @@ class DrillEnv(EnvBase):
         self._generator = torch.Generator(device=device)
         self._generator.manual_seed(seed)
         return super().to(device)
+
+    def snapshot(self) -> dict[str, Any]:
+        """What continues this env exactly: {"state": {field: tensor} of the drills' ``SimState`` (CPU copies;
+        None before the first reset), "generator": the generator's state (uint8 tensor)}. With ``restore`` a
+        resumed training run draws the same starts, noise and motion as one that never stopped."""
+        state = None if self._state is None else {n: getattr(self._state, n).detach().cpu().clone()
+                                                   for n in tensor_fields()}
+        return {"state": state, "generator": self._generator.get_state()}
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Continue from ``snapshot()`` (moved to this env's device); ValueError when it has another number
+        of drills or other state fields (the env was built otherwise)."""
+        state = snapshot["state"]
+        if state is not None:
+            names = sorted(tensor_fields())
+            if sorted(state) != names:
+                raise ValueError(f"env snapshot holds the fields {sorted(state)}, this simulator's state {names}")
+            n = int(state["tip"].shape[0])
+            if n != self.num_envs:
+                raise ValueError(f"env snapshot holds {n} drills, this env has num_envs={self.num_envs}")
+            self._state = SimState(**{k: v.to(self.device) for k, v in state.items()})
+        self._generator.set_state(snapshot["generator"])
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

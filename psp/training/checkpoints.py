@@ -5,7 +5,9 @@
     init_policy_from(trainer, "runs/<run>")                     # a new run from another's actor + critic
 
 A checkpoint is a dict with ``CHECKPOINT_KEYS`` (format ``CHECKPOINT_FORMAT``) plus "best",
-"safety_grid_shape", "tracker", "rng" and "safety_rng"; every load failure is a
+"safety_grid_shape", "tracker", "rng", "safety_rng" and, written during a run, "rollout" (where
+collection stands: the env's drills and generator, the collector's carrier, the pose sampler's
+generators), so that a resumed run continues bit for bit. Every load failure is a
 ``CheckpointError`` that says what does not fit (a NaN or infinite weight included: a broken
 ensemble would otherwise reach the filter).
 """
@@ -21,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 
 from psp.models.actor_critic import OBS_KEY
 from psp.training.run_folder import atomic_torch_save
@@ -154,7 +157,61 @@ def trainer_state(trainer) -> dict[str, Any]:
         "tracker": {"ret": tracker.ret, "unsafe": tracker.unsafe, "length": tracker.length},
         "rng": _rng_state(),
         "safety_rng": trainer.safety_loss.generator.get_state(),
+        **({} if trainer.collector is None else {"rollout": rollout_state(trainer)}),
     }
+
+
+def _carrier(collector) -> Any:
+    """The collector's carrier: the TensorDict [N] its next batch starts from (the drills' current observation
+    and info keys). TorchRL keeps it in ``Collector._carrier``; exact resume needs it."""
+    carrier = getattr(collector, "_carrier", None)
+    if carrier is None:
+        raise RuntimeError(f"{type(collector).__name__} has no _carrier (a torchrl version other than 0.14?): "
+                           "exact resume cannot save where the drills are")
+    return carrier
+
+
+def rollout_state(trainer) -> dict[str, Any]:
+    """Where collection stands between two batches: the training env's drills and generator (``DrillEnv.snapshot``),
+    the collector's carrier (CPU copy), and the pose-state sampler's two generators. With ``resume_rollout`` a
+    resumed run continues the episodes in flight instead of starting new ones."""
+    env = trainer.env
+    # the env's own keys: the policy's outputs in the carrier (action, logits, features) are overwritten by the
+    # next step before anything reads them
+    keys = [*env.observation_spec.keys(True, True), *env.full_done_spec.keys(True, True)]
+    out: dict[str, Any] = {"env": env.snapshot(),
+                           "carrier": _carrier(trainer.collector).select(*keys).cpu().clone().to_dict()}
+    if trainer.pose_states is not None:
+        out["pose_states"] = {"poses": trainer.pose_states.generator.get_state(),
+                              "env": trainer.pose_states.env.snapshot()}
+    return out
+
+
+def resume_rollout(trainer, collector) -> bool:
+    """After a ``restore``: put the saved rollout (``rollout_state``) and every random state into the training env,
+    the fresh ``collector`` (whose construction reset the env and may have drawn numbers) and the pose sampler;
+    True when the checkpoint had them (the run continues bit for bit), False when it had not (new episodes)."""
+    saved = trainer.resume_from
+    trainer.resume_from = None
+    if saved is None:
+        return False
+    if "rng" in saved:
+        _set_rng_state(saved["rng"])
+    rollout = saved.get("rollout")
+    if rollout is None:
+        return False
+    trainer.env.restore(rollout["env"])
+    carrier = _carrier(collector)
+    keys = {k for k in carrier.keys(True, True) if not (isinstance(k, tuple) and k[0] == "collector")}
+    saved_keys = {k for k in TensorDict(rollout["carrier"], batch_size=carrier.batch_size).keys(True, True)}
+    if saved_keys != keys:
+        raise CheckpointError(f"the checkpoint's rollout holds the keys {sorted(map(str, saved_keys))}, this run's "
+                              f"collector {sorted(map(str, keys))}: resume with the run's own env config")
+    carrier.update(TensorDict(rollout["carrier"], batch_size=carrier.batch_size).to(carrier.device))
+    if trainer.pose_states is not None and "pose_states" in rollout:
+        trainer.pose_states.generator.set_state(rollout["pose_states"]["poses"])
+        trainer.pose_states.env.restore(rollout["pose_states"]["env"])
+    return True
 
 
 def _load_for(trainer, path: str | Path) -> dict[str, Any]:
@@ -199,11 +256,17 @@ def restore(trainer, path: str | Path) -> None:
         _set_rng_state(state["rng"])
     if "safety_rng" in state:
         trainer.safety_loss.generator.set_state(state["safety_rng"])
-    # a fresh env seed so that a resumed run does not replay the episodes of its start
-    seed = int(trainer.cfg.seed)
-    trainer.env.set_seed(seed + 1000 * trainer.batches)
-    if trainer.pose_states is not None:
-        trainer.pose_states.set_seed(seed + POSE_SEED_OFFSET + 1000 * trainer.batches)
+    # the rollout and the global generators are put back once the run's collector exists (resume_rollout)
+    trainer.resume_from = {k: state[k] for k in ("rng", "rollout") if k in state}
+    if "rollout" not in state:
+        # a checkpoint without its rollout (inference-only, or older): new episodes from a fresh env seed, so
+        # that the run does not replay the episodes of its start; the continuation is not bit-identical
+        seed = int(trainer.cfg.seed)
+        trainer.env.set_seed(seed + 1000 * trainer.batches)
+        if trainer.pose_states is not None:
+            trainer.pose_states.set_seed(seed + POSE_SEED_OFFSET + 1000 * trainer.batches)
+        log.warning("checkpoint %s holds no rollout state: the resumed run starts new episodes (not bit-identical "
+                    "to an uninterrupted run)", path)
     log.info("resumed from %s at %d frames (%d batches)", path, trainer.frames, trainer.batches)
 
 

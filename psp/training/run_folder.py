@@ -204,3 +204,53 @@ def read_metrics(run_dir: str | Path) -> dict[str, tuple[list[int], list[float]]
                     values.append(float(row[1]))
         out[f.relative_to(root).with_suffix("").as_posix()] = (steps, values)
     return out
+
+
+def _metric_rows(path: Path) -> list[tuple[int, str]]:
+    """(frames, line) of each well-formed "frames,value" row of a metric file; a torn last line (a kill while
+    writing) and any other malformed line are dropped."""
+    rows = []
+    with open(path, newline="") as fh:
+        for line in fh.read().splitlines():
+            parts = line.split(",")
+            if len(parts) != 2:
+                continue
+            try:
+                frames = int(float(parts[0]))
+                float(parts[1])
+            except ValueError:
+                continue
+            rows.append((frames, line))
+    return rows
+
+
+def truncate_metrics(run_dir: str | Path, frames: int, drop_eval_at: bool = False) -> int:
+    """Cut every metric file of a run to the rows at or before ``frames`` (a resumed run's checkpoint), so that
+    the rows a killed run logged after its checkpoint are not logged twice; with ``drop_eval_at`` the
+    ``eval/`` rows at ``frames`` go too (the resume evaluates that checkpoint again). Files left empty are removed.
+    Each file is rewritten atomically; returns the number of rows removed."""
+    root = Path(run_dir) / "metrics" / "scalars"
+    removed = 0
+    for f in sorted(root.rglob("*.csv")) if root.is_dir() else []:
+        is_eval = f.relative_to(root).parts[0] == "eval"
+        rows = _metric_rows(f)
+        keep = [line for step, line in rows if step < frames or (step == frames and not (is_eval and drop_eval_at))]
+        n_lines = len(f.read_text().splitlines())
+        if len(keep) == n_lines:
+            continue
+        removed += n_lines - len(keep)
+        if keep:
+            atomic_write_text(f, "".join(f"{line}\n" for line in keep))
+        else:
+            f.unlink()
+    return removed
+
+
+def remove_stale_temps(run_dir: str | Path) -> list[Path]:
+    """Remove the temp files of atomic writes (``.<name>.*.tmp``, see ``atomic_replace``) that a killed process
+    left in a run folder (its own files, not wandb/); call it only while holding the folder. Returns them."""
+    run_dir = Path(run_dir)
+    stale = [p for p in run_dir.rglob(".*.tmp") if p.is_file() and "wandb" not in p.relative_to(run_dir).parts]
+    for p in stale:
+        p.unlink()
+    return stale

@@ -18,6 +18,8 @@ from __future__ import annotations
 import logging
 import math
 import random
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,10 +43,12 @@ from psp.sim.motion import NO_MOVE
 from psp.sim.observation import FINE_OBS_KEY
 from psp.training import checkpoints
 from psp.training.checkpoints import POSE_SEED_OFFSET, first_nonfinite, save_checkpoint
+from psp.training.curves import write_curves
 from psp.training.episodes import EpisodeTracker, batch_metrics, gs_table
 from psp.training.metrics import Metrics
 from psp.training.minibatch import take_rows
 from psp.training.process import setup_process
+from psp.training.run_folder import remove_stale_temps, truncate_metrics
 from psp.training.schedules import lr_factor, start_align
 
 log = logging.getLogger(__name__)
@@ -71,6 +75,15 @@ def make_env(cfg: DictConfig, instances: list, num_envs: int | None, seed: int, 
 class NonFiniteTrainingError(RuntimeError):
     """A loss or a weight of the policy or the safety ensemble became NaN or infinite: the run stops
     there, and nothing is checkpointed from it (the last good last.pt stays)."""
+
+
+class TrainingInterrupted(RuntimeError):
+    """``run`` stopped early on SIGINT (Ctrl-C) or SIGTERM after writing a checkpoint; ``exit_code`` is the shell's
+    128 + signal number (130, 143). The command reports it in one line and skips the final evaluation."""
+
+    def __init__(self, message: str, signal_name: str):
+        super().__init__(message)
+        self.exit_code = 128 + int(getattr(signal, signal_name))
 
 
 def check_filter_config(safety: DictConfig) -> None:
@@ -145,6 +158,12 @@ class Trainer:
         #: "The policy")
         self.is_left = torch.tensor([i.side == "left" for i in self.instances], dtype=torch.bool)
         self.start_align = 0.0
+        #: the live Collector while ``run`` collects (its carrier goes into checkpoints), else None
+        self.collector: Collector | None = None
+        #: what ``checkpoints.restore`` read and ``run`` puts back once its collector exists
+        self.resume_from: dict | None = None
+        #: "SIGINT" or "SIGTERM" when ``run`` stopped early on that signal (after a checkpoint), else None
+        self.interrupted: str | None = None
         self.apply_curriculum()
 
     def apply_curriculum(self) -> float:
@@ -206,6 +225,22 @@ class Trainer:
             if better:
                 self.best = float(value)
                 save_checkpoint(self.run_dir, "best", checkpoints.trainer_state(self))
+
+    def check_interrupted(self) -> None:
+        """Raise ``TrainingInterrupted`` when ``run`` stopped on a signal (its checkpoint is written)."""
+        if self.interrupted is not None:
+            raise TrainingInterrupted(
+                f"{self.interrupted}: training stopped at {self.frames} frames and saved "
+                f"{checkpoints.checkpoint_path(self.run_dir, 'last')}; continue it with resume={self.run_dir}",
+                self.interrupted)
+
+    def draw_curves(self) -> None:
+        """Refresh the run folder's metrics.csv and learning_curves.png (``psp.training.curves``); a failure to
+        draw is logged, never allowed to end a run."""
+        try:
+            write_curves(self.run_dir)
+        except Exception as err:  # noqa: BLE001 - a picture is not worth a training run
+            log.warning("could not write the learning curves of %s: %s", self.run_dir, err)
 
     # -- non-finite values stop the run --
     def _stop(self, what: str, at: int, phase: str, hint: str) -> None:
@@ -326,19 +361,25 @@ class Trainer:
                 total, count = sums[f"{part}_mse"]
                 metrics[f"safety/{part}_rmse_mm"] = math.sqrt(total / count)
         if "filter_intervened" in data.keys():
-            metrics["safety/intervention_rate"] = float(data["filter_intervened"].float().mean())
+            metrics["safety/intervention_rate_pct"] = 100.0 * float(data["filter_intervened"].float().mean())
         else:  # the filter is off in the rollouts: how often it would have acted
             total, count = sums.get("would_intervene", [0.0, 0.0])
-            metrics["safety/intervention_rate"] = total / count if count else float("nan")
+            metrics["safety/intervention_rate_pct"] = 100.0 * total / count if count else float("nan")
         return metrics
 
     # -- the loop --
+    @property
+    def end_frames(self) -> int:
+        """Frames at which ``run`` stops collecting: ``algo.total_frames``, or ``algo.stop_frames`` when that is
+        set and smaller (it ends collection early; the schedules still run over total_frames)."""
+        a = self.cfg.algo
+        return int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
+
     def run(self, metrics_log: Metrics) -> dict[str, float]:
         """Collect and train until ``algo.total_frames`` (or ``algo.stop_frames``, ``algo.time_limit_s``),
         log to ``metrics_log`` and checkpoint; returns the latest value of every metric."""
         cfg, a = self.cfg, self.cfg.algo
-        # algo.stop_frames ends collection early; the schedules still run over total_frames
-        end = int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
+        end = self.end_frames
         remaining = end - self.frames
         last: dict[str, float] = {}
         if remaining <= 0:
@@ -353,9 +394,12 @@ class Trainer:
             device=self.device,
             auto_register_policy_transforms=False,
         )
+        self.collector = collector
+        checkpoints.resume_rollout(self, collector)  # a resumed run: the drills, carrier and RNGs it saved
         bar = tqdm(total=end, initial=self.frames, unit="frame", dynamic_ncols=True,
                    disable=not cfg.logger.progress_bar, desc=f"{self.protocol.name}:{self.protocol.tag}")
         t_collect = t_start = time.perf_counter()
+        stop = StopSignals()
         try:
             for data in collector:
                 t0 = time.perf_counter()
@@ -375,29 +419,79 @@ class Trainer:
                     metrics_log.log(m, step=self.frames)
                 if self.batches % cfg.checkpoint.every_batches == 0:
                     self.save(last)
+                    self.draw_curves()
                 bar.update(data.numel())
                 bar.set_postfix(fps=f"{m['time/frames_per_s']:.0f}", reward=f"{m['train/reward']:.3f}",
-                                safe=f"{last.get('train/safe_rate', float('nan')):.2f}",
+                                safe=f"{last.get('train/safe_rate_pct', float('nan')):.0f}%",
                                 pen=f"{last.get('train/penetration_mm', float('nan')):.1f}")
                 if a.time_limit_s is not None and time.perf_counter() - t_start > a.time_limit_s:
                     log.warning("algo.time_limit_s=%s reached at %d frames: stopping", a.time_limit_s, self.frames)
                     break
+                if stop.received is not None:
+                    self.interrupted = stop.received
+                    break
                 t_collect = time.perf_counter()
+            self.save(last)  # with the carrier: a resume (or a longer run) continues from here exactly
+            self.draw_curves()
         finally:
+            stop.restore()
             bar.close()
             collector.shutdown()
-        self.save(last)
+            self.collector = None
         return last
+
+
+class StopSignals:
+    """While alive, the first SIGINT (Ctrl-C) or SIGTERM only records its name in ``received``: the loop
+    finishes the batch, checkpoints and returns. A second one stops at once (KeyboardInterrupt / SystemExit;
+    the last checkpoint stays). Outside the main thread (no handlers possible) it records nothing."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self):
+        self.received: str | None = None
+        self._old: dict[int, object] = {}
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for name in self.SIGNALS:
+            num = getattr(signal, name)
+            self._old[num] = signal.signal(num, self._handle)
+
+    def _handle(self, signum: int, frame) -> None:
+        name = signal.Signals(signum).name
+        if self.received is not None:  # the second signal: stop now
+            self.restore()
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise SystemExit(128 + signum)
+        self.received = name
+        log.warning("%s: stopping after this batch with a checkpoint (send it again to stop at once)", name)
+
+    def restore(self) -> None:
+        for num, old in self._old.items():
+            signal.signal(num, old)
+        self._old = {}
 
 
 def start_trainer(cfg: DictConfig, run_dir: str | Path) -> Trainer:
     """The trainer of a run folder (``cfg`` a typed TrainConfig): resumed from its last.pt when
-    ``cfg.resume`` is set, its actor and critic from ``cfg.init_from``'s weights when that is."""
+    ``cfg.resume`` is set, its actor and critic from ``cfg.init_from``'s weights when that is.
+
+    On resume the metric files are cut back to the checkpoint's frame count (rows a killed run logged after it
+    would otherwise appear twice), and a folder whose run was killed before its first checkpoint starts over.
+    Temp files of interrupted atomic writes are removed first (the caller holds the folder)."""
     run_dir = Path(run_dir)
     setup_process(cfg.num_threads)
+    for p in remove_stale_temps(run_dir):
+        log.info("removed %s (a write interrupted by a kill)", p)
     trainer = Trainer(cfg, run_dir)
-    if cfg.resume:
-        checkpoints.restore(trainer, checkpoints.checkpoint_path(run_dir, "last"))
+    last = checkpoints.checkpoint_path(run_dir, "last")
+    if cfg.resume and not last.is_file():
+        log.warning("resume=%s: no checkpoint yet (the run stopped before its first one): it starts over", run_dir)
+        truncate_metrics(run_dir, 0)
+    elif cfg.resume:
+        checkpoints.restore(trainer, last)
+        truncate_metrics(run_dir, trainer.frames, drop_eval_at=trainer.frames >= trainer.end_frames)
     elif cfg.init_from:
         checkpoints.init_policy_from(trainer, cfg.init_from)
     return trainer

@@ -90,6 +90,22 @@ def test_same_seed_same_rollout_and_set_seed(instances):
     assert (roll(env, 1) == a).all()
 
 
+def test_snapshot_and_restore_continue_exactly(instances):
+    """A snapshot mid-episode, restored into another env built alike (a resumed run), continues bit for bit:
+    the same drills, noise and auto-resets (horizon 6 < 10 steps)."""
+    env = make(instances, seed=5)
+    td = env.rollout(4, RandomPolicy(seed=0), break_when_any_done=False)[..., -1]["next"]
+    snap = env.snapshot()
+    want = env.rollout(10, RandomPolicy(seed=1), auto_reset=False, tensordict=td.clone(), break_when_any_done=False)
+    other = make(instances, seed=123)
+    other.reset()  # the state and generator it had are overwritten
+    other.restore(snap)
+    got = other.rollout(10, RandomPolicy(seed=1), auto_reset=False, tensordict=td.clone(), break_when_any_done=False)
+    assert (got == want).all()
+    with pytest.raises(ValueError, match="num_envs=4"):
+        make(instances, n=4).restore(snap)
+
+
 def test_truncation_at_horizon_and_autoreset(instances):
     env = make(instances, horizon=4)
     data = env.rollout(10, RandomPolicy(seed=0), break_when_any_done=False)

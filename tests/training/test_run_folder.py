@@ -6,7 +6,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from psp.training.run_folder import REPO, atomic_torch_save, atomic_write_json, capture_git, read_metrics
+from psp.training.run_folder import (
+    REPO,
+    atomic_torch_save,
+    atomic_write_json,
+    capture_git,
+    read_metrics,
+    remove_stale_temps,
+    truncate_metrics,
+)
 
 
 def test_atomic_write_replaces_and_leaves_no_temp(tmp_path):
@@ -50,7 +58,7 @@ def test_read_metrics(tmp_path):
     assert read_metrics(tmp_path) == {"train/reward": ([100, 200], [0.5, 0.75])}
 
 
-# --- exclusive ownership (issue 21, item 2) ------------------------------------------------
+# --- exclusive ownership ------------------------------------------------
 
 
 def _hold_in_subprocess(folder: Path):
@@ -131,3 +139,38 @@ def test_a_run_folder_held_by_another_process_is_refused(tmp_path):
         assert not (run / "config.yaml").exists()
     finally:
         holder.communicate("", timeout=60)
+
+
+def _metric(run: Path, name: str, text: str) -> Path:
+    f = run / "metrics" / "scalars" / f"{name}.csv"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(text)
+    return f
+
+
+def test_truncate_metrics_keeps_the_rows_up_to_the_checkpoint(tmp_path):
+    # a run checkpointed at 1024 frames, killed while writing the row at 2048 (a torn last line)
+    reward = _metric(tmp_path, "train/reward", "512,0.1\n1024,0.2\n1536,0.3\n2048,0.")
+    late = _metric(tmp_path, "train/late", "1536,1.0\n")  # first logged after the checkpoint
+    ev = _metric(tmp_path, "eval/safe_rate", "512,50.0\n1024,nan\n")
+    assert truncate_metrics(tmp_path, 1024) == 3
+    assert reward.read_text() == "512,0.1\n1024,0.2\n"
+    assert not late.exists()
+    assert ev.read_text() == "512,50.0\n1024,nan\n"  # an evaluation at the checkpoint stays ...
+    assert truncate_metrics(tmp_path, 1024, drop_eval_at=True) == 1  # ... unless the resume evaluates it again
+    assert ev.read_text() == "512,50.0\n"
+    assert read_metrics(tmp_path)["train/reward"] == ([512, 1024], [0.1, 0.2])
+    assert truncate_metrics(tmp_path, 1024) == 0  # nothing left to cut
+    assert truncate_metrics(tmp_path, 0) == 3  # a resume that starts over
+    assert read_metrics(tmp_path) == {}
+
+
+def test_remove_stale_temps_takes_only_interrupted_writes(tmp_path):
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "wandb").mkdir()
+    stale = [tmp_path / "checkpoints" / ".last.pt.ab12.tmp", tmp_path / ".eval.json.cd34.tmp"]
+    kept = [tmp_path / "checkpoints" / "last.pt", tmp_path / "wandb" / ".x.tmp", tmp_path / "notes.tmp"]
+    for p in stale + kept:
+        p.write_bytes(b"x")
+    assert sorted(remove_stale_temps(tmp_path)) == sorted(stale)
+    assert all(p.exists() for p in kept) and not any(p.exists() for p in stale)
