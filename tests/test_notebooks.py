@@ -4,6 +4,7 @@ nbclient on a smoke run's outputs (end-to-end tier: a smoke training run + its e
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -25,8 +26,8 @@ def test_stored_clean_and_read_only(path):
         assert c.outputs == [] and c.execution_count is None, "outputs must be stripped before committing"
     src = "\n".join(c.source for c in code)
     assert "psp.results" in src
-    for forbidden in ("psp.train", "Trainer", "psp.evaluate import", "evaluate_agent", "rollout("):
-        assert forbidden not in src, f"notebooks only read results; found {forbidden!r}"
+    for forbidden in (r"psp\.train\b", r"\bTrainer\b", r"psp\.evaluate import", "evaluate_agent", r"rollout\("):
+        assert not re.search(forbidden, src), f"notebooks only read results; found {forbidden!r}"  # psp.training: fine
     assert "os.environ.get(" in src  # the parameter convention: PSP_RUNS / PSP_RESULTS / PSP_FIGURES
 
 
@@ -67,3 +68,17 @@ def test_notebook_executes_on_a_smoke_run(path, smoke_outputs, monkeypatch, tmp_
         assert pngs == ["grades.png", "tradeoff.png"]
         text = "".join(o.get("data", {}).get("text/markdown", "") for c in nb.cells for o in c.get("outputs", []))
         assert "| smoke | Duke |" in text
+
+
+@pytest.mark.e2e
+def test_the_documented_nbconvert_command_runs(smoke_outputs, tmp_path):
+    """docs/evaluation.md's command: ``jupyter nbconvert --to notebook --execute`` from the dev install, the
+    executed copy into --output-dir (the stored notebook stays clean)."""
+    env = {**os.environ, "PSP_RUNS": str(smoke_outputs / "runs"), "PSP_FIGURES": str(tmp_path / "figures")}
+    out = subprocess.run([sys.executable, "-m", "jupyter", "nbconvert", "--to", "notebook", "--execute",
+                          "--output-dir", str(tmp_path / "executed"), "notebooks/learning_curves.ipynb"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    executed = nbformat.read(tmp_path / "executed" / "learning_curves.ipynb", as_version=4)
+    assert any(o.get("output_type") == "display_data" for c in executed.cells for o in c.get("outputs", []))
+    assert (tmp_path / "figures" / "learning_curves_smoke.png").is_file()

@@ -1,7 +1,12 @@
-"""Simulator benchmark: ``python -m psp.bench sim [--quick] [--json]``.
+"""Simulator benchmark: ``python -m psp.bench sim [--quick | --full] [--json]``.
 
-Rows: the batched simulator at each batch size (1, 64, 1024, 4096 on CPU; + 8192 on CUDA)
-with the observation off, the CPU preset's and the paper preset's (``--obs``; also
+Default (a few minutes on 2 CPU cores): batches 1, 64 and 1024 (+ 4096 and 8192 on CUDA) with the observation
+off and the CPU preset's. ``--full``: also batch 4096 and the paper preset's observation (the old full sweep);
+``--quick``: batches 1 and 64 on Duke L3. The header prints first and each row as it finishes; a row whose
+estimated memory (``row_bytes``) exceeds the free memory is refused in one line before anything runs.
+
+Rows: the batched simulator at each batch size with the observation off, the CPU preset's and the paper preset's
+(``--obs``; also
 ``cpu_counts`` / ``cpu_counts_dense``: the CPU preset plus the safety ensemble's counting view
 at the actor's point stride / at every surface column), and the numpy reference
 (one drill) in the same run, each batched row once per kernel (``--kernels``: the
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -110,30 +116,63 @@ def bench_reference(instances, obs: str, steps: int) -> dict:
             "ms_per_step": dt * 1e3, "steps_per_cpu_s": 1.0 / cpu}
 
 
-def table(rows: list[dict]) -> str:
-    head = (f"{'impl':10s} {'kernel':7s} {'device':7s} {'batch':>6s} {'obs':6s} {'steps/s':>11s} {'steps/cpu-s':>12s} "
-            f"{'ms/step':>9s} {'bytes/env':>10s}")
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        b = "-" if r["bytes_per_env"] is None else f"{r['bytes_per_env']:,}"
-        c = "-" if r.get("steps_per_cpu_s") is None else f"{r['steps_per_cpu_s']:,.0f}"
-        lines.append(f"{r['impl']:10s} {r['kernel']:7s} {r['device']:7s} {r['batch']:6d} {r['obs']:6s} "
-                     f"{r['steps_per_s']:11,.0f} {c:>12s} {r['ms_per_step']:9.1f} {b:>10s}")
-    return "\n".join(lines)
+HEADER = (f"{'impl':10s} {'kernel':7s} {'device':7s} {'batch':>6s} {'obs':16s} {'steps/s':>11s} {'steps/cpu-s':>12s} "
+          f"{'ms/step':>9s} {'bytes/env':>10s}")
+
+
+def row_line(r: dict) -> str:
+    b = "-" if r["bytes_per_env"] is None else f"{r['bytes_per_env']:,}"
+    c = "-" if r.get("steps_per_cpu_s") is None else f"{r['steps_per_cpu_s']:,.0f}"
+    return (f"{r['impl']:10s} {r['kernel']:7s} {r['device']:7s} {r['batch']:6d} {r['obs']:16s} "
+            f"{r['steps_per_s']:11,.0f} {c:>12s} {r['ms_per_step']:9.1f} {b:>10s}")
+
+
+#: per drill, beside the observation: pose, scalars, damage record and the episode's surface points (about 0.1 MB
+#: at 1 mm, ``Simulator.state_bytes_per_drill``), with room for the step's temporaries
+STATE_BYTES = 1e6
+
+
+def row_bytes(obs: str, batch: int) -> float:
+    """Estimated memory of one batched row: per drill ``STATE_BYTES`` plus its observation (uint8 cells) and the
+    binning's int64 cell index per cell (9 bytes per cell; the fine view's cells included)."""
+    cfg = preset_config(obs)
+    cells = int(np.prod(cfg.obs_shape)) if cfg.observation else 0
+    if cfg.observation and cfg.fine_obs_shape is not None:
+        cells += int(np.prod(cfg.fine_obs_shape))
+    return batch * (STATE_BYTES + 9.0 * cells)
+
+
+def ratios(rows: list[dict], kernels: list[str]) -> list[str]:
+    """The closing lines: each kernel against the reference, and native against torch, at batch 1024 with the CPU
+    preset's observation, all measured in this run."""
+    cpu = {(r["kernel"], r["batch"], r["obs"]): r["steps_per_s"] for r in rows if r["device"] == "cpu"}
+    ref = cpu.get(("-", 1, "cpu")) or cpu.get(("-", 1, "off"))
+    out = []
+    for kern in kernels:
+        best = cpu.get((kern, 1024, "cpu"))
+        if ref and best:
+            out.append(f"batch 1024, cpu preset, {kern} kernel: {best:,.0f} drill-steps/s = {best / ref:,.0f} x the "
+                       "reference")
+    nat, tor = cpu.get(("native", 1024, "cpu")), cpu.get(("torch", 1024, "cpu"))
+    if nat and tor:
+        out.append(f"native / torch kernel, batch 1024, cpu preset: {nat / tor:.2f} x")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m psp.bench sim", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="batches 1 and 64, Duke L3 only, few steps")
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="batches 1 and 64, Duke L3 only, few steps")
+    size.add_argument("--full", action="store_true", help="the full sweep: + batch 4096 and the paper observation")
     ap.add_argument("--json", action="store_true", help="print the rows as a JSON list instead of the table")
     ap.add_argument("--device", default="auto", help="cpu, cuda or auto (cpu, plus cuda when present)")
     ap.add_argument("--humans", nargs="+", default=["Duke"])
     ap.add_argument("--levels", nargs="+", default=None)
     ap.add_argument("--spacing", type=float, default=1.0, help="simulation grid spacing, mm")
     ap.add_argument("--batches", nargs="+", type=int, default=None)
-    ap.add_argument("--obs", nargs="+", default=list(OBS_PRESETS), choices=[*OBS_PRESETS, *FINE_VARIANTS],
-                    help="observation presets; cpu_counts / cpu_counts_dense add the ensemble's counting view "
-                         "(actor's stride / every column)")
+    ap.add_argument("--obs", nargs="+", default=None, choices=[*OBS_PRESETS, *FINE_VARIANTS],
+                    help="observation presets (default off cpu; --full adds paper); cpu_counts / cpu_counts_dense "
+                         "add the ensemble's counting view (actor's stride / every column)")
     ap.add_argument("--steps", type=int, default=None, help="timed steps per row")
     ap.add_argument("--warmup", type=int, default=None, help="untimed steps first")
     ap.add_argument("--reference-steps", type=int, default=None)
@@ -143,41 +182,53 @@ def main(argv: list[str] | None = None) -> int:
                          "native runs on the CPU only)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    devices = ["cpu"] if args.device in ("auto", "cpu") else [args.device]
+    if args.device == "auto" and torch.cuda.is_available():
+        devices.append("cuda")
+    obs_list = args.obs or (list(OBS_PRESETS) if args.full else ["off", "cpu"])
+
+    def batches_of(dev: str) -> list[int]:
+        if args.batches:
+            return args.batches
+        if args.quick:
+            return [1, 64]
+        return [1, 64, 1024] + ([4096] if args.full or dev == "cuda" else []) + ([8192] if dev == "cuda" else [])
+
+    from psp.bench.memory import available_bytes
+
+    for dev in devices:  # every row's memory, before anything runs
+        free = available_bytes(torch.device(dev))
+        need = max(row_bytes(o, b) for o in obs_list for b in batches_of(dev))
+        if need > free:
+            print(f"psp.bench sim: the largest row ({dev}) needs about {need / 1e9:.1f} GB, {free / 1e9:.1f} GB are "
+                  "free: pass smaller --batches or fewer --obs", file=sys.stderr)
+            return 2
+    if not args.json:
+        print(HEADER, flush=True)
     from psp.anatomy.library import build_instances
 
     levels = args.levels or (["L3"] if args.quick else ["L1", "L2", "L3", "L4", "L5"])
     instances = build_instances(args.humans, levels=levels, spacing=args.spacing)
-    devices = ["cpu"] if args.device in ("auto", "cpu") else [args.device]
-    if args.device == "auto" and torch.cuda.is_available():
-        devices.append("cuda")
     steps = args.steps or (3 if args.quick else 5)
     warmup = args.warmup if args.warmup is not None else (3 if args.quick else 15)
     rows = []
+
+    def add(row: dict) -> None:
+        rows.append(row)
+        if not args.json:
+            print(row_line(row), flush=True)
+
     for dev in devices:
-        batches = args.batches or ([1, 64] if args.quick else [1, 64, 1024, 4096] + ([8192] if dev == "cuda" else []))
-        for obs in args.obs:
-            for b in batches:
+        for obs in obs_list:
+            for b in batches_of(dev):
                 for kern in [k for k in args.kernels if dev == "cpu" or k == "torch"]:
-                    rows.append(bench_batched(instances, obs, b, dev, steps, warmup, kern))
-                    if not args.json:
-                        print(table(rows[-1:]).splitlines()[-1], flush=True)
-    for obs in [o for o in args.obs if o in ("off", "cpu")]:  # the reference has the actor's view only
-        rows.append(bench_reference(instances, obs, args.reference_steps or (1 if args.quick else 3)))
+                    add(bench_batched(instances, obs, b, dev, steps, warmup, kern))
+    for obs in [o for o in obs_list if o in ("off", "cpu")]:  # the reference has the actor's view only
+        add(bench_reference(instances, obs, args.reference_steps or (1 if args.quick else 3)))
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
-        print()
-        print(table(rows))
-        cpu = {(r["kernel"], r["batch"], r["obs"]): r["steps_per_s"] for r in rows if r["device"] == "cpu"}
-        ref = cpu.get(("-", 1, "cpu")) or cpu.get(("-", 1, "off"))
-        for kern in args.kernels:
-            best = cpu.get((kern, 1024, "cpu"))
-            if ref and best:
-                print(f"\nbatch 1024, cpu preset, {kern} kernel: {best:,.0f} drill-steps/s "
-                      f"= {best / ref:,.0f} x the reference")
-        nat, tor = cpu.get(("native", 1024, "cpu")), cpu.get(("torch", 1024, "cpu"))
-        if nat and tor:
-            print(f"native / torch kernel, batch 1024, cpu preset: {nat / tor:.2f} x")
-        print("steps/s: wall clock; steps/cpu-s: per second of this process's CPU time (what an idle core gives "
-              "when the machine is shared)")
+        print("\n".join(["", *ratios(rows, args.kernels),
+                         "steps/s: wall clock; steps/cpu-s: per second of this process's CPU time (what an idle core "
+                         "gives when the machine is shared)"]))
     return 0

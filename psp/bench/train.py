@@ -1,17 +1,25 @@
-"""Training throughput benchmark: ``python -m psp.bench train [--presets cpu paper] [--json]``.
+"""Training throughput benchmark: ``python -m psp.bench train [--presets cpu paper | --full] [--json]``.
+
+By default the presets that fit the machine: ``cpu`` on a CPU, ``cpu`` and ``paper`` on a GPU whose free memory
+holds the paper preset. ``--presets`` names them (the paper preset on a CPU only when asked); ``--full`` runs every
+preset that fits and says which it leaves out. Each preset's memory (``psp.bench.memory.train_bytes``) is checked
+against the free memory before anything runs: a preset asked for that does not fit is refused in one line.
+The header prints first and each row as its preset finishes.
 
 End-to-end frames per second of the training loop (``psp.training.trainer``) (collect with the Collector over the
 batched env, then PPO epochs + the safety ensemble's pass) for each env/model preset pair,
 after one warm-up batch. Rows: preset, device, frames_per_s, collect_s, update_s (wall
 seconds per batch), frames_per_cpu_s, collect_cpu_s, update_cpu_s (the same in this process's
 CPU time: what an otherwise idle core gives on a shared machine), frames_per_batch, num_envs,
-batches.
+batches, mem_estimate_gb (the estimate checked first) and peak_rss_gb (this process's peak resident memory after
+the preset: the measured figure beside the estimate; it only grows, so a later preset's is an upper bound).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -20,6 +28,7 @@ from pathlib import Path
 import torch
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
+PRESETS = ("cpu", "paper")  # env + model preset pairs (conf/env/<name>.yaml, conf/model/<name>.yaml)
 
 
 def _sync(device: torch.device) -> None:
@@ -27,21 +36,29 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bench_train(preset: str, device: str = "cpu", batches: int = 3, overrides: Sequence[str] = (),
-                num_threads: int = 1) -> dict:
-    """Time ``batches`` training iterations of the ``preset`` env + model (after one warm-up)."""
+def preset_config(preset: str, device: str, overrides: Sequence[str] = ()):
+    """The typed training config of the bench: the individual protocol on Duke with the ``preset`` env + model."""
     from hydra import compose, initialize_config_dir
-    from torchrl.collectors import Collector
 
     from psp.config import typed
-    from psp.training.process import setup_process
-    from psp.training.trainer import Trainer
 
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose("config", overrides=["+experiment=individual", "human=Duke", f"env={preset}",
                                            f"model={preset}", f"device={device}", "logger.mode=disabled",
                                            "logger.progress_bar=false", *overrides])
-    cfg = typed(cfg)
+    return typed(cfg)
+
+
+def bench_train(preset: str, device: str = "cpu", batches: int = 3, overrides: Sequence[str] = (),
+                num_threads: int = 1) -> dict:
+    """Time ``batches`` training iterations of the ``preset`` env + model (after one warm-up)."""
+    from torchrl.collectors import Collector
+
+    from psp.bench.memory import peak_rss_bytes, train_bytes
+    from psp.training.process import setup_process
+    from psp.training.trainer import Trainer
+
+    cfg = preset_config(preset, device, overrides)
     setup_process(num_threads)
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp))
@@ -80,12 +97,48 @@ def bench_train(preset: str, device: str = "cpu", batches: int = 3, overrides: S
             "frames_per_batch": frames,
             "num_envs": int(trainer.env.batch_size[0]),
             "batches": batches,
+            "mem_estimate_gb": train_bytes(cfg)["total"] / 1e9,
+            "peak_rss_gb": peak_rss_bytes() / 1e9,
         }
+
+
+HEADER = (f"{'preset':8} {'device':24} {'frames/s':>9} {'collect s':>10} {'update s':>9} {'frames/cpu-s':>12} "
+          f"{'collect cpu-s':>13} {'update cpu-s':>12} {'batch':>6} {'envs':>5} {'est. GB':>8} {'peak GB':>8}")
+
+
+def row_line(r: dict) -> str:
+    return (f"{r['preset']:8} {r['device']:24} {r['frames_per_s']:9.0f} {r['collect_s']:10.2f} {r['update_s']:9.2f} "
+            f"{r['frames_per_cpu_s']:12.0f} {r['collect_cpu_s']:13.2f} {r['update_cpu_s']:12.2f} "
+            f"{r['frames_per_batch']:6d} {r['num_envs']:5d} {r['mem_estimate_gb']:8.1f} {r['peak_rss_gb']:8.1f}")
+
+
+def plan(presets: Sequence[str] | None, full: bool, device: str, overrides: Sequence[str]) -> tuple[list, list]:
+    """(presets to run, one-line notes): the asked ones, or those that fit (default: cpu, plus paper on a GPU;
+    ``full``: every preset). A preset asked for by name that does not fit raises ``MemoryError`` with the line."""
+    from psp.bench.memory import available_bytes, train_bytes
+
+    free = available_bytes(torch.device(device))
+    asked = list(presets) if presets else list(PRESETS if full or device.startswith("cuda") else ("cpu",))
+    run, notes = [], []
+    for pr in asked:
+        need = train_bytes(preset_config(pr, device, overrides))["total"]
+        if need <= free:
+            run.append(pr)
+            continue
+        fix = "lower algo.frames_per_batch and algo.minibatch_size"
+        line = (f"preset {pr} needs about {need / 1e9:.0f} GB ({device}; psp.bench.memory), {free / 1e9:.0f} GB are "
+                f"free: {f'run it on a GPU, or {fix}' if device == 'cpu' else fix}")
+        if presets:
+            raise MemoryError(line)
+        notes.append(f"left out: {line}")
+    return run, notes
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m psp.bench train", description=__doc__.splitlines()[0])
-    p.add_argument("--presets", nargs="+", default=["cpu", "paper"], help="env/model preset names")
+    p.add_argument("--presets", nargs="+", default=None, choices=PRESETS,
+                   help="env/model presets (default: those that fit: cpu, plus paper on a GPU)")
+    p.add_argument("--full", action="store_true", help="every preset that fits this machine's free memory")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--batches", type=int, default=3, help="timed batches per preset (after one warm-up)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -93,14 +146,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("overrides", nargs="*", help="extra config overrides, e.g. algo.frames_per_batch=2048")
     args = p.parse_args(argv)
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    rows = [bench_train(pr, device, args.batches, args.overrides, args.threads) for pr in args.presets]
+    try:
+        presets, notes = plan(args.presets, args.full, device, args.overrides)
+    except MemoryError as err:
+        print(f"psp.bench train: {err}", file=sys.stderr)
+        return 2
+    for note in notes:
+        print(note, file=sys.stderr, flush=True)
+    if not args.json:
+        print(HEADER, flush=True)
+    rows = []
+    for pr in presets:
+        rows.append(bench_train(pr, device, args.batches, args.overrides, args.threads))
+        if not args.json:
+            print(row_line(rows[-1]), flush=True)
     if args.json:
         print(json.dumps(rows, indent=1))
-    else:
-        print(f"{'preset':8} {'device':24} {'frames/s':>9} {'collect s':>10} {'update s':>9} "
-              f"{'frames/cpu-s':>12} {'collect cpu-s':>13} {'update cpu-s':>12} {'batch':>6} {'envs':>5}")
-        for r in rows:
-            print(f"{r['preset']:8} {r['device']:24} {r['frames_per_s']:9.0f} {r['collect_s']:10.2f} "
-                  f"{r['update_s']:9.2f} {r['frames_per_cpu_s']:12.0f} {r['collect_cpu_s']:13.2f} "
-                  f"{r['update_cpu_s']:12.2f} {r['frames_per_batch']:6d} {r['num_envs']:5d}")
     return 0

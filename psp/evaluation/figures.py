@@ -2,8 +2,7 @@
 
 - ``plot_trajectories``: tip paths and final drill axes over the anatomy, forward (coronal, x-z),
   side (sagittal, y-z) and top (axial, x-y) views through the GS entry (paper Figure 3).
-- ``plot_learning_curves``: metrics of run folders against collected frames, one line per run,
-  one figure per protocol (paper Figure 4a, b).
+- ``plot_grades``: the breach grades of every summary row as stacked bars, labelled in words.
 - ``safe_distance_map``: the ensemble's predicted safe distance (and the simulator's true l_safe)
   for drill tips on a plane through the pedicle, drill along the GS, with the vertebra outline
   (paper Figure 4c).
@@ -11,7 +10,8 @@
 - ``export_trajectory_mesh``: PLY meshes (open3d, imported lazily) of the anatomy's surfaces, the
   GS drill, the final drill and the tip path of one trajectory.
 
-Every file is written atomically (temp file in the target folder + os.replace).
+Every file is written atomically (temp file in the target folder + os.replace). Learning curves (paper
+Figure 4a, b) are ``psp.training.curves``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,10 @@ import numpy as np
 import torch
 
 from psp.core.labels import CANCELLOUS, CORTICAL, LABEL_COLORS, LABEL_NAMES, NOGO
-from psp.training.run_folder import atomic_replace
+from psp.evaluation.metrics import GRADES
+from psp.evaluation.tables import lambda_label
+from psp.training.curves import pyplot as _plt
+from psp.training.curves import save_figure
 
 _VIEWS = {  # name: (axis held fixed, (horizontal axis, vertical axis))
     "forward (x-z)": (1, (0, 2)),
@@ -34,26 +37,6 @@ _VIEWS = {  # name: (axis held fixed, (horizontal axis, vertical axis))
     "top (x-y)": (2, (0, 1)),
 }
 _AXIS = "xyz"
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
-    """``fig.savefig`` to ``path`` atomically (format from the suffix, png by default), then close
-    the figure."""
-    path = Path(path)
-    fmt = path.suffix[1:].lower() or "png"
-    try:
-        return atomic_replace(path, lambda f: fig.savefig(f, format=fmt, dpi=dpi, bbox_inches="tight"))
-    finally:
-        _plt().close(fig)
 
 
 def _label_rgb(plane: np.ndarray) -> np.ndarray:
@@ -70,9 +53,32 @@ def _legend_handles():
 # --- trajectories (Figure 3) ------------------------------------------------------------------
 
 
+def anatomy_box(grid, gs_list: Sequence, margin_mm: float = 15.0, approach_mm: float = 40.0) -> np.ndarray:
+    """float64[2, 3] world box (mm, lower and upper corner) that frames the anatomy of a trajectory figure.
+
+    The box of the bone voxels (cortical and cancellous; the whole grid when it has none) joined with each
+    GS's approach start (``approach_mm`` before the entry), entry and exit, widened by ``margin_mm`` on every
+    side. It never depends on where a policy drove its drill, so a runaway drill cannot shrink the anatomy.
+    """
+    bone = (grid.labels == CORTICAL) | (grid.labels == CANCELLOUS)
+    if bone.any():
+        idx = [np.flatnonzero(bone.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+        lo = grid.index_to_world(np.array([i[0] for i in idx])) - 0.5 * grid.spacing
+        hi = grid.index_to_world(np.array([i[-1] for i in idx])) + 0.5 * grid.spacing
+    else:
+        lo, hi = grid.lower_mm, grid.lower_mm + grid.extent_mm
+    points = [lo, hi]
+    for gs in gs_list:
+        e, u = np.asarray(gs.entry, dtype=np.float64), np.asarray(gs.direction, dtype=np.float64)
+        points += [e - approach_mm * u, e, np.asarray(gs.exit, dtype=np.float64)]
+    pts = np.stack(points)
+    return np.stack([pts.min(0) - margin_mm, pts.max(0) + margin_mm])
+
+
 def plot_trajectories(traj, instances: Sequence, indices: Sequence[int] | None = None, path: str | Path = "traj.png",
-                      title: str = "", max_episodes: int = 6, axis_length: float = 60.0) -> Path:
-    """Tip paths over one vertebra in forward, side and top views.
+                      title: str = "", max_episodes: int = 6, axis_length: float = 60.0,
+                      margin_mm: float = 15.0) -> Path:
+    """Tip paths over one vertebra in forward, side and top views, framed on the anatomy.
 
     Args:
         traj: ``psp.evaluation.rollout.Trajectories``.
@@ -81,8 +87,11 @@ def plot_trajectories(traj, instances: Sequence, indices: Sequence[int] | None =
             Only episodes on the vertebra of the first drawn episode are drawn.
         path: PNG to write.
         axis_length: mm of the final drill axis drawn behind the tip.
+        margin_mm: air around the anatomy's box (``anatomy_box``) in each view.
     The background of each view is the label slice through the GS entry of that episode's
-    instance; green = safe episode, red = unsafe; the GS is the dashed black line, o = start.
+    instance; green = safe episode, red = unsafe; the GS is the dashed black line, o = start. The axes
+    show the anatomy whatever the policy did: paths are clipped at the frame, and a drill whose final tip
+    lies outside it is marked by a triangle on the frame's edge (counted in the view's title).
     """
     plt = _plt()
     if indices is None:
@@ -96,6 +105,8 @@ def plot_trajectories(traj, instances: Sequence, indices: Sequence[int] | None =
     inst0 = instances[int(traj.instance[indices[0]])]
     grid = inst0.grid
     indices = [n for n in indices if instances[int(traj.instance[n])].grid is grid]
+    drawn = list({id(i): i for i in (instances[int(traj.instance[n])] for n in indices)}.values())
+    box = anatomy_box(grid, [i.gs for i in drawn], margin_mm)
     gs = inst0.gs
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.2))
     lo, hi = grid.lower_mm, grid.lower_mm + grid.extent_mm
@@ -104,6 +115,7 @@ def plot_trajectories(traj, instances: Sequence, indices: Sequence[int] | None =
         plane = np.take(grid.labels, idx, axis=fixed)  # dims (h, v) in axis order
         ax.imshow(_label_rgb(plane).transpose(1, 0, 2), origin="lower", extent=(lo[h], hi[h], lo[v], hi[v]),
                   interpolation="nearest")
+        outside = 0
         for n in indices:
             p = traj.tip_path[n].numpy()
             colour = "limegreen" if bool(traj.safe[n]) else "red"
@@ -112,64 +124,68 @@ def plot_trajectories(traj, instances: Sequence, indices: Sequence[int] | None =
             tip, ex = traj.tip[n].numpy(), traj.rot[n, :, 0].numpy()
             back = tip - axis_length * ex
             ax.plot([tip[h], back[h]], [tip[v], back[v]], "-", color=colour, lw=2.5, alpha=0.5)
-        for inst in {id(i): i for i in (instances[int(traj.instance[n])] for n in indices)}.values():
+            at = np.array([tip[h], tip[v]])
+            edge = np.clip(at, box[0, [h, v]], box[1, [h, v]])
+            if not np.allclose(at, edge):  # the final tip left the frame: mark where it went out
+                outside += 1
+                ax.plot(*edge, marker="^", color=colour, ms=9, mec="black", clip_on=False, zorder=5)
+        for inst in drawn:
             e, x, u = np.asarray(inst.gs.entry), np.asarray(inst.gs.exit), np.asarray(inst.gs.direction)
             a = e - 40.0 * u
             ax.plot([a[h], x[h]], [a[v], x[v]], "--", color="black", lw=1.2)
             ax.plot(e[h], e[v], "k+", ms=8)
+        ax.set_xlim(box[0, h], box[1, h])
+        ax.set_ylim(box[0, v], box[1, v])
         ax.set_xlabel(f"{_AXIS[h]} (mm)")
         ax.set_ylabel(f"{_AXIS[v]} (mm)")
-        ax.set_title(f"{name}, slice {_AXIS[fixed]} = {grid.origin[fixed] + idx * grid.spacing:.0f} mm")
+        out_note = f"\n{outside} of {len(indices)} final tips outside the frame (triangles)" if outside else ""
+        ax.set_title(f"{name}, slice {_AXIS[fixed]} = {grid.origin[fixed] + idx * grid.spacing:.0f} mm{out_note}",
+                     fontsize=10)
         ax.set_aspect("equal")
-    axes[-1].legend(handles=_legend_handles(), loc="upper right", fontsize=7)
+    fig.legend(handles=_legend_handles(), loc="upper center", bbox_to_anchor=(0.5, 0.02),
+               ncol=len(_legend_handles()), fontsize=8, frameon=False)
     fig.suptitle(title or f"{inst0.human} {inst0.level}: {len(indices)} trajectories (green safe, red unsafe, "
                           "dashed GS)")
     return save_figure(fig, path)
 
 
-# --- learning curves (Figure 4a, b) ---------------------------------------------------------
+# --- breach grades --------------------------------------------------------------------------
 
 
-DEFAULT_CURVES: tuple[str, ...] = ("train/return", "train/safe_rate", "train/penetration_mm", "safety/rmse_mm")
+GRADE_COLOURS = ("#2ca02c", "#bcbd22", "#ff7f0e", "#d62728", "#7f0000")  # A green ... E dark red
 
 
-def plot_learning_curves(curves: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence[float]]]],
-                         path: str | Path, metrics: Sequence[str] = DEFAULT_CURVES, title: str = "",
-                         smooth: int = 1) -> Path:
-    """One panel per metric, one line per run.
+def row_label(r: Mapping) -> str:
+    """A summary row in words: "<policy> on <human>, with filter, lambda = 1" or "..., without filter"."""
+    filt = bool(int(r.get("filter") or 0))
+    lm = lambda_label(r.get("lmbda"))
+    which = (f"with filter, lambda = {lm}" if lm else "with filter") if filt else "without filter"
+    return f"{r['policy']} on {r['human']}, {which}"
+
+
+def plot_grades(rows: Sequence[Mapping], path: str | Path, title: str = "") -> Path:
+    """Breach grades (Gertzbein-Robbins A..E, % of placed drills) of each summary row as stacked bars.
 
     Args:
-        curves: {run label: {metric: (frames, values)}} (``psp.training.run_folder.read_metrics`` per run).
-        metrics: metric names to draw (missing ones are skipped in a run).
-        smooth: moving-average window in logged points (1 = raw).
+        rows: summary rows (``results.csv``, ``psp.results.load_results``) with ``grade_<G>_pct``; a missing or
+            NaN share counts as 0.
+    Each bar is labelled in words (``row_label``); the legend sits beside the bars, never over them.
     """
     plt = _plt()
-    metrics = list(metrics)
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6), squeeze=False)
-    for ax, m in zip(axes[0], metrics, strict=True):
-        for label, run in curves.items():
-            if m not in run or not run[m][0]:
-                continue
-            x = np.asarray(run[m][0], dtype=np.float64)
-            y = np.asarray(run[m][1], dtype=np.float64)
-            if smooth > 1 and len(y) >= smooth:
-                y = np.convolve(y, np.ones(smooth) / smooth, mode="valid")
-                x = x[smooth - 1:]
-            ax.plot(x, y, label=label, lw=1.2)
-        ax.set_xlabel("frames")
-        ax.set_title(m)
-        ax.grid(alpha=0.3)
-    handles, labels = [], []
-    for ax in axes[0]:  # one legend for all panels, below them (a run may miss a metric)
-        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            if lab not in labels:
-                handles.append(h)
-                labels.append(lab)
-    if handles:
-        fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=min(3, len(labels)),
-                   fontsize=8)
-    if title:
-        fig.suptitle(title)
+    fig, ax = plt.subplots(figsize=(8.5, 0.9 + 0.42 * len(rows)))
+    labels = [row_label(r) for r in rows]
+    left = np.zeros(len(rows))
+    for g, colour in zip(GRADES, GRADE_COLOURS, strict=True):
+        vals = np.array([float(r.get(f"grade_{g}_pct") or 0.0) for r in rows])
+        vals = np.nan_to_num(vals, nan=0.0)
+        ax.barh(range(len(rows)), vals, left=left, color=colour, label=f"grade {g}")
+        left += vals
+    ax.set_yticks(range(len(rows)), labels)
+    ax.invert_yaxis()  # first row on top, as in the tables
+    ax.set_xlim(0.0, 100.0)
+    ax.set_xlabel("share of placed drills (%)")
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False, title="breach grade")
+    ax.set_title(title or "breach grades (A: no breach ... E: 6 mm or more)")
     return save_figure(fig, path)
 
 

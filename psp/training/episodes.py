@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 
@@ -113,14 +115,14 @@ def batch_metrics(data: TensorDictBase, tracker: EpisodeTracker, gs_penetration:
     eps = tracker.update(data)
     if "return" in eps:
         m["train/return"] = float(eps["return"].mean())
-        m["train/safe_rate"] = float(eps["safe"].mean())
+        m["train/safe_rate_pct"] = 100.0 * float(eps["safe"].float().mean())
         m["train/episode_length"] = float(eps["length"].mean())
         m["train/episodes"] = float(eps["return"].numel())
         for k in INFO_KEYS:
             if k in eps:
                 m[f"train/{k}"] = float(eps[k].mean())
-        if "angle_rad" in eps:  # alignment with the GS at the episode's end
-            m["train/angle_rad"] = float(eps["angle_rad"].mean())
+        if "angle_rad" in eps:  # alignment with the GS at the episode's end, degrees as in eval.json
+            m["train/angle_deg"] = math.degrees(float(eps["angle_rad"].mean()))
         if "penetration_mm" in eps:
             m["train/safe_penetration_mm"] = float((eps["penetration_mm"] * eps["safe"]).mean())
         if gs_penetration is not None and "instance" in eps and "penetration_mm" in eps:

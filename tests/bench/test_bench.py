@@ -57,3 +57,70 @@ def test_lsafe_benchmark_rows(capsys):
         assert {"lattice", "h", "probes", "early", "worst_early_mm", "late", "mean_abs_mm"} <= set(r)
         assert 0 < r["probes"] <= 34
     assert rows[0]["early"] == 0 and rows[0]["worst_early_mm"] == 0.0
+
+
+def test_sim_benchmark_prints_its_header_first_then_each_row(capsys):
+    argv = ["sim", "--quick", "--batches", "2", "--obs", "off", "--steps", "1", "--warmup", "1", "--reference-steps",
+            "1", "--kernels", "torch"]
+    assert bench_main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:5] == ["impl", "kernel", "device", "batch", "obs"]
+    assert [ln.split()[:5] for ln in lines[1:3]] == [["batched", "torch", "cpu", "2", "off"],
+                                                      ["reference", "-", "cpu", "1", "off"]]
+
+
+def test_sim_benchmark_refuses_rows_that_do_not_fit(capsys, monkeypatch):
+    from psp.bench import memory
+    from psp.bench.sim import row_bytes
+
+    # batch 4096 with the paper view: 4096 drills x (1 MB state + 9 bytes x 100 x 100 x 20 cells) = 11.47 GB
+    assert row_bytes("paper", 4096) == 4096 * (1e6 + 9.0 * 200_000)
+    monkeypatch.setattr(memory, "available_bytes", lambda device: 5 * 10**9)
+    assert bench_main(["sim", "--full"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.count("\n") == 1
+    assert "the largest row (cpu) needs about 11.5 GB, 5.0 GB are free" in out.err
+
+
+def test_train_memory_estimate_by_hand():
+    from types import SimpleNamespace
+
+    from psp.bench.memory import BASE_BYTES, layer_elements, train_bytes
+
+    # the cpu preset: a 32 x 32 x 16 grid, "value" encoding (1 channel), kernel = stride 4 then 2
+    assert layer_elements([32, 32, 16], 1, [16, 32], [4, 2], [4, 2], [0, 0]) == [16384, 16 * 256, 32 * 32]
+    enc = SimpleNamespace(channels=[16, 32], kernel_sizes=[4, 2], strides=[4, 2], paddings=[0, 0], encoding="value",
+                          embedding_dim=4)
+    cfg = SimpleNamespace(model=SimpleNamespace(encoder=enc), env=SimpleNamespace(obs_shape=[32, 32, 16]),
+                          algo=SimpleNamespace(frames_per_batch=6400, minibatch_size=1024))
+    est = train_bytes(cfg)
+    assert est["batch"] == 2 * 6400 * 16384  # uint8 observation and next observation
+    assert est["gae"] == 2 * 6400 * 4 * (16384 + 4096)  # both at once, the first layer's input + output
+    assert est["update"] == 2 * 2 * 1024 * 4 * (16384 + 4096 + 1024)
+    assert est["total"] == BASE_BYTES + est["batch"] + est["gae"]
+
+
+def test_train_benchmark_refuses_the_paper_preset_that_does_not_fit(capsys, monkeypatch):
+    from psp.bench import memory
+
+    monkeypatch.setattr(memory, "available_bytes", lambda device: 20 * 10**9)
+    assert bench_main(["train", "--presets", "paper", "--device", "cpu"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.count("\n") == 1
+    assert "preset paper needs about 65 GB (cpu; psp.bench.memory), 20 GB are free: run it on a GPU" in out.err
+    from psp.bench.train import plan
+
+    # the default on a CPU is the cpu preset; --full leaves the paper preset out with a note instead of refusing
+    assert plan(None, False, "cpu", []) == (["cpu"], [])
+    run, notes = plan(None, True, "cpu", [])
+    assert run == ["cpu"] and len(notes) == 1 and notes[0].startswith("left out: preset paper needs about 65 GB")
+
+
+def test_train_benchmark_prints_its_header_first_then_each_row(capsys):
+    argv = ["train", "--device", "cpu", "--batches", "1", "env.num_envs=8", "algo.frames_per_batch=64",
+            "algo.minibatch_size=32", "anatomy.levels=[L3]"]
+    assert bench_main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:3] == ["preset", "device", "frames/s"] and lines[0].split()[-4:] == ["est.", "GB",
+                                                                                                  "peak", "GB"]
+    assert len(lines) == 2 and lines[1].split()[:2] == ["cpu", "cpu"] and lines[1].split()[-4:-2] == ["64", "8"]
