@@ -13,7 +13,7 @@ defaults:
   - logger: default
   - _self_
 
-protocol: individual  # individual | crossval | smoke (set by the experiment files)
+protocol: null        # individual | crossval | smoke: set by +experiment=...; none chosen is refused
 human: null           # individual / smoke: required, one of anatomy.humans
 holdout: null         # crossval: required, one of anatomy.humans
 seed: 0

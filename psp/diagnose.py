@@ -12,7 +12,8 @@ episode's first unsafe step (``psp.evaluation.unsafe``; the episodes of ``python
 seed=S episodes=N``). ``mirror-twin``: those states and their mirror twins with fresh surface
 noise (``psp.evaluation.mirror_twin``). ``seeds``: the evaluations under a folder (a multirun over
 ``seed``) pooled over their seeds (``psp.evaluation.seeds``). Filter options left out keep the
-checkpoint's. Results print as markdown; bad input exits with a one-line error.
+checkpoint's. Results print as markdown; bad input exits with a one-line error and status 2 (``PSP_DEBUG=1``
+shows its traceback; psp.training.cli).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from psp.training.checkpoints import CheckpointError
+from psp.training.cli import run_command
 
 FILTER_MODES = ("constant", "forward_step")
 
@@ -173,10 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name, 1) < 1:
             ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(1)
-    try:
-        print(args.func(args))
-    except (FileNotFoundError, ValueError, KeyError, CheckpointError) as err:
-        ap.exit(2, f"{ap.prog} {args.command}: error: {err}\n")
+    run_command(lambda: print(args.func(args)))  # a user error: one line on stderr, exit status 2
     return 0
 
 

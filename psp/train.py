@@ -7,7 +7,8 @@
 
 Wiring only: the config (conf/, schemas in psp.config) fixes the run (psp.training.resume), the
 trainer trains (psp.training.trainer), and the evaluation package evaluates the result without
-and with the filter (psp.evaluation.after_training -> eval.json in the run folder).
+and with the filter (psp.evaluation.after_training -> eval.json in the run folder). A user error is one line
+on stderr and exit status 2, and a failed start leaves no folder (psp.training.cli, docs/training.md).
 """
 
 from __future__ import annotations
@@ -20,10 +21,10 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import psp.config  # noqa: F401  (registers train_schema and the run folder's resolvers)
-from psp.evaluation.after_training import eval_scalars, evaluate_after_training
+from psp.evaluation.after_training import eval_scalars, evaluate_after_training, summary_text, write_eval
+from psp.training.cli import run_command
 from psp.training.metrics import Metrics
-from psp.training.resume import prepare_run, release_run
-from psp.training.run_folder import atomic_write_json
+from psp.training.resume import discard_failed_start, prepare_run, release_run
 from psp.training.trainer import start_trainer
 
 
@@ -34,35 +35,32 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     trainer = start_trainer(cfg, run_dir)
     metrics = Metrics(run_dir, cfg, run_dir.name)
     trainer.run(metrics)
+    if trainer.interrupted is not None:  # Ctrl-C / SIGTERM: checkpointed, no evaluation
+        metrics.close()
+        trainer.check_interrupted()
     result = evaluate_after_training(cfg, trainer.agent, trainer.protocol, trainer.frames)
-    atomic_write_json(run_dir / "eval.json", result)
+    write_eval(run_dir, result)  # an earlier evaluation (before a resume) is kept in evaluations/
     metrics.log({f"eval/{k}": v for k, v in eval_scalars(result).items()}, step=trainer.frames)
     metrics.close()
+    trainer.draw_curves()  # metrics.csv and learning_curves.png with the evaluation's rows
     return result
-
-
-def _gs_note(summary: dict) -> str:
-    return f" ({summary['penetration_gs_pct']:.0f}% of GS)" if "penetration_gs_pct" in summary else ""
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
-    cfg = prepare_run(cfg, run_dir, overrides=hc.overrides.task)  # takes the folder exclusively (.lock)
     try:
-        result = train(cfg, run_dir)
-    finally:
-        release_run(run_dir)
-    wo, wf = result["without_filter"], result["with_filter"]
-    print(
-        f"run folder: {run_dir}\n"
-        f"eval ({result['eval_humans']}, {int(wo['episodes'])} episodes): "
-        f"without filter safe {wo['safe_rate']:.1f}% penetration {wo['penetration_mm']:.1f} mm{_gs_note(wo)}"
-        f" | with filter safe {wf['safe_rate']:.1f}% penetration {wf['penetration_mm']:.1f} mm{_gs_note(wf)}"
-        f"\nresults: {run_dir / 'eval.json'}, metrics: {run_dir / 'metrics'}"
-    )
+        cfg = prepare_run(cfg, run_dir, overrides=hc.overrides.task)  # takes the folder exclusively (.lock)
+        try:
+            result = train(cfg, run_dir)
+        finally:
+            release_run(run_dir)
+    except BaseException:
+        discard_failed_start(run_dir)  # a start that failed leaves no folder (psp.training.resume)
+        raise
+    print(summary_text(result, run_dir))
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)  # a user error: one line on stderr, exit status 2 (PSP_DEBUG=1: the traceback)

@@ -26,11 +26,22 @@ def _run(module: str, args: list[str], timeout: float = 240.0) -> subprocess.Com
                           timeout=timeout)
 
 
-def test_default_output_folders():
-    assert _eval_dir("runs/r1", None, None, None, None) == "runs/r1/evaluation"
-    assert _eval_dir(None, "runs/r1/checkpoints/best.pt", None, None, None) == "runs/r1/evaluation"
+def test_default_output_folders(tmp_path):
+    run = tmp_path / "r1"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "best.pt").write_bytes(b"")
+    assert _eval_dir(str(run), None, None, None, None) == f"{run}/evaluation"
+    assert _eval_dir(None, f"{run}/checkpoints/best.pt", None, None, None) == f"{run}/evaluation"
     assert _eval_dir(None, None, "gs_follower", ["Duke", "Ella"], None) == "outputs/evaluate/gs_follower__Duke+Ella"
-    assert _eval_dir(None, None, None, None, "multirun/t2") == "multirun/t2/table2"
+    assert _eval_dir(None, None, None, None, str(tmp_path)) == f"{tmp_path}/table2"
+    # a path that is not there (or not of its kind) is refused before Hydra creates a folder under it
+    for args, message in (((f"{tmp_path}/typo", None, None, None, None), "run=.*/typo: no such folder"),
+                          ((None, f"{run}/checkpoints/nope.pt", None, None, None), "checkpoint=.*: no such file"),
+                          ((None, str(run), None, None, None), "checkpoint=.* is a folder"),
+                          ((None, None, None, None, f"{tmp_path}/nope"), "gather=.*/nope: no such folder")):
+        with pytest.raises((FileNotFoundError, ValueError), match=message):
+            _eval_dir(*args)
+    assert not (tmp_path / "typo").exists()
 
 
 def test_scripted_policy(tmp_path):
@@ -54,7 +65,7 @@ def test_run_folder_with_lambda_sweep_and_bad_input(tmp_path):
 
 
 def test_an_evaluation_into_an_occupied_folder_is_refused(tmp_path):
-    """Issue 21: a second evaluation into a folder used to leave one's CSVs beside the other's report."""
+    """A second evaluation into a folder must not leave one's CSVs beside the other's report."""
     first = _run("psp.evaluate", ["policy=random", "human=Duke", "env.horizon=10", *TINY, f"hydra.run.dir={tmp_path}"])
     assert first.returncode == 0, first.stderr[-3000:]
     before = (tmp_path / "results.csv").read_text()
@@ -126,3 +137,38 @@ def test_smoke_training_multirun_through_submitit_local(tmp_path):
     assert g.returncode == 0, g.stderr[-3000:]
     rows = read_csv(tmp_path / "g" / "table2.csv")
     assert {r["source"] for r in rows} == {"smoke__Duke__0__0", "smoke__Duke__1__1"}
+
+
+# --- failed evaluations and gathers: one line, exit status 2, no folder ---
+
+
+def _refused(out: subprocess.CompletedProcess, message: str) -> None:
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1, out.stderr[-3000:]
+    assert lines[0].startswith("error: ") and message in lines[0], lines[0]
+
+
+def test_failed_evaluations_leave_no_folder(tmp_path):
+    typo = tmp_path / "typo"
+    _refused(_run("psp.evaluate", [f"run={typo}"]), f"run={typo}: no such folder")
+    assert not typo.exists()
+    run = make_run(tmp_path / "individual__Duke__0__x")
+    _refused(_run("psp.evaluate", [f"run={run}", "episodes=0"]), "episodes=0 is out of range: allowed episodes >= 1")
+    assert not (run / "evaluation").exists()
+    _refused(_run("psp.evaluate", [f"run={run}", "num_threads=0"]), "num_threads=0 is out of range")
+    assert not (run / "evaluation").exists()
+
+
+def test_gather_names_a_corrupt_results_file(tmp_path):
+    bad = tmp_path / "bad" / "results.csv"
+    bad.parent.mkdir()
+    bad.write_bytes(b"\xff\xfe\x00garbage")
+    _refused(_run("psp.evaluate", [f"gather={tmp_path}"]), f"no readable results.csv: {bad} is not a psp results.csv")
+    assert not (tmp_path / "table2").exists()
+    good = _run("psp.evaluate", ["policy=random", "human=Duke", "env.horizon=5", *TINY,
+                                 f"hydra.run.dir={tmp_path / 'ev'}"])
+    assert good.returncode == 0, good.stderr[-3000:]
+    out = _run("psp.evaluate", [f"gather={tmp_path}", f"hydra.run.dir={tmp_path / 'g'}"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert f"skipped 1 unreadable results file(s): {bad}" in out.stdout + out.stderr
+    assert [r["policy"] for r in read_csv(tmp_path / "g" / "table2.csv")] == ["random"]

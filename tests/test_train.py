@@ -1,7 +1,7 @@
 """python -m psp.train end to end: the smoke experiment, resume, init_from, bad checkpoints.
 
-The smoke run (tiny observation grid, one level, a few thousand frames) is the contract of
-issue 5: it finishes in under a minute on CPU and leaves a complete run folder.
+The smoke run (tiny observation grid, one level, a few thousand frames) has a contract:
+it finishes in under a minute on CPU and leaves a complete run folder.
 """
 
 from __future__ import annotations
@@ -54,11 +54,12 @@ def smoke_run(tmp_path_factory) -> tuple[Path, float]:
 def test_smoke_leaves_a_complete_run_folder(smoke_run):
     run_dir, wall = smoke_run
     assert wall < 60.0, f"smoke run took {wall:.0f} s"
-    for f in ("config.yaml", "git.txt", "git.diff", "eval.json", "checkpoints/last.pt", ".hydra/config.yaml"):
+    for f in ("config.yaml", "git.txt", "git.diff", "eval.json", "checkpoints/last.pt", ".hydra/config.yaml",
+              "metrics.csv", "learning_curves.png"):
         assert (run_dir / f).is_file(), f
     metrics = read_metrics(run_dir)
     for name in ("train/reward", "train/cost", "train/loss_objective", "train/loss_critic", "train/kl_approx",
-                 "train/clip_fraction", "train/explained_variance", "safety/mse", "safety/intervention_rate",
+                 "train/clip_fraction", "train/explained_variance", "safety/mse", "safety/intervention_rate_pct",
                  "time/frames_per_s"):
         assert name in metrics, name
     steps = metrics["train/reward"][0]
@@ -66,11 +67,11 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
     # start curriculum (conf/experiment/smoke.yaml): 1 - (frames / 2048) / 0.5 at 0, 512, 1024, 1536 frames
     assert metrics["train/start_align"][1] == pytest.approx([1.0, 0.5, 0.0, 0.0])
     assert "train/r_align" in metrics  # the approach shaping's per-step mean
-    assert "train/angle_rad" in metrics  # the final axis's angle to the GS
+    assert "train/angle_deg" in metrics  # the final axis's angle to the GS
     assert "train/penetration_gs_pct_left" in metrics and "train/penetration_gs_pct_right" in metrics
     result = json.loads((run_dir / "eval.json").read_text())
     for policy in ("without_filter", "with_filter"):
-        for k in ("safe_rate", "penetration_mm", "damage_mm"):
+        for k in ("safe_rate_pct", "penetration_mm", "penetration_gs_mm", "damage_mm"):
             assert k in result[policy]
     assert result["with_filter"]["side_guard"] is False  # safety.side_guard's default, recorded
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run missing"
@@ -192,13 +193,13 @@ def test_safety_ensemble_on_the_fine_view_with_pose_states(smoke_run, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     state = load_checkpoint(new_dir)
     assert state["grid_shape"] == [16, 16, 8] and state["safety_grid_shape"] == [8, 8, 8]
-    assert json.loads((new_dir / "eval.json").read_text())["with_filter"]["safe_rate"] >= 0
+    assert json.loads((new_dir / "eval.json").read_text())["with_filter"]["safe_rate_pct"] >= 0
     metrics = read_metrics(new_dir)
-    rate = metrics["safety/intervention_rate"][1]
+    rate = metrics["safety/intervention_rate_pct"][1]
     for part in ("pose", "policy"):
         rmse = metrics[f"safety/{part}_rmse_mm"][1]
         assert len(rmse) == 2 and all(0 < v < 100 for v in rmse), part
-    assert all(0 <= v <= 1 for v in rate)
+    assert all(0 <= v <= 100 for v in rate)  # percent
     loaded = load_agent(new_dir / "checkpoints" / "last.pt")
     assert loaded.agent.ensemble.encoder.grid_shape == (8, 8, 8)
     result = evaluate_agent(loaded, episodes=4, num_envs=4, filter_mode="with")
@@ -223,7 +224,7 @@ SWEEP_TINY = ["+experiment=smoke", "algo.total_frames=512", "algo.frames_per_bat
 
 
 def test_a_sweep_over_any_key_gives_each_job_its_folder(tmp_path):
-    """Issue 21: ``-m algo.lr=1e-3,3e-4`` used to write both jobs into one smoke__Duke__0 folder."""
+    """``-m algo.lr=1e-3,3e-4`` must not write both jobs into one smoke__Duke__0 folder."""
     out = _run(["-m", *SWEEP_TINY, "algo.lr=1e-3,3e-4", f"hydra.sweep.dir={tmp_path}"], timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     runs = sorted(p.parent for p in tmp_path.glob("*/config.yaml"))
@@ -240,3 +241,57 @@ def test_a_new_run_into_an_occupied_folder_is_refused(smoke_run):
     assert out.returncode != 0
     assert "already holds a run" in out.stderr and f"resume={run_dir}" in out.stderr, out.stderr[-2000:]
     assert (run_dir / "config.yaml").read_text() == before
+
+
+# --- refused starts: one line, exit status 2, no folder ---
+
+SMOKE_QUIET = ["+experiment=smoke", "logger.mode=disabled", "logger.progress_bar=false"]
+
+
+def _refused(out: subprocess.CompletedProcess, message: str) -> None:
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1, out.stderr[-3000:]
+    assert lines[0].startswith("error: ") and message in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["human=Duke", "logger.mode=disabled"], "no experiment chosen: add +experiment=individual human=<name>"),
+    ([*SMOKE_QUIET, "algo.gae.gamma=1.5"], "algo.gae.gamma=1.5 is out of range: allowed 0 < algo.gae.gamma <= 1"),
+    ([*SMOKE_QUIET, "human=Bob"], "human='Bob' is not an available human"),
+    ([*SMOKE_QUIET, "algo.lrr=1"], "Key 'lrr' not in 'AlgoConfig'"),  # Hydra's composition error
+    # refused by the trainer once the env is built, after the run's config.yaml was written
+    ([*SMOKE_QUIET, "algo.frames_per_batch=500"], "algo.frames_per_batch=500 must be a multiple of the env's"),
+    ([*SMOKE_QUIET, "device=cuda"], "device='cuda' but CUDA is not available on this machine: use device=cpu"),
+])
+def test_a_refused_start_is_one_line_and_leaves_no_folder(tmp_path, args, message):
+    if "device=cuda" in args and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    run_dir = tmp_path / "run"
+    _refused(_run([*args, f"hydra.run.dir={run_dir}"]), message)
+    assert not run_dir.exists()
+
+
+def test_a_mistyped_or_failed_resume_leaves_nothing(smoke_run, tmp_path):
+    typo = tmp_path / "typo"
+    _refused(_run([f"resume={typo}", "logger.mode=disabled"]), f"resume={typo}: no such folder")
+    assert not typo.exists()
+    run_dir, _ = smoke_run
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name in ("config.yaml", "git.txt", "git.diff"):
+        (copy / name).write_bytes((run_dir / name).read_bytes())
+    (copy / "checkpoints").mkdir()
+    (copy / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
+    (copy / "git.txt").write_text("the run's own provenance\n")
+    before = sorted(p.name for p in copy.iterdir())
+    _refused(_run([f"resume={copy}", "logger.mode=disabled"]), "last.pt is corrupt or truncated")
+    after = sorted(p.name for p in copy.iterdir() if p.name not in (".hydra", "train.log"))  # Hydra's, as on success
+    assert after == before and (copy / "git.txt").read_text() == "the run's own provenance\n"
+
+
+def test_debug_switch_shows_the_traceback(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "psp.train", "human=Duke", f"hydra.run.dir={tmp_path / 'run'}"],
+                         cwd=ROOT, env={**os.environ, "PSP_DEBUG": "1", "WANDB_SILENT": "true"},
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1 and "Traceback (most recent call last)" in out.stderr
+    assert "ValueError: no experiment chosen" in out.stderr and not (tmp_path / "run").exists()

@@ -1,6 +1,6 @@
 """Calibration report: planned PW / GS of every instance next to the paper's and literature's figures.
 
-Rows (one per human, level, side) carry exactly ``JSON_KEYS``. Targets (issue 2):
+Rows (one per human, level, side) carry exactly ``JSON_KEYS``. Targets:
 - per-human mean ideal penetration within 10 % of the paper's ideal column (method section 10);
 - per-human mean ideal damage within 25 % of the paper's;
 - Duke's PW per level (mean of both sides) within 15 % of the literature (method section 13);

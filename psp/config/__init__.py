@@ -4,10 +4,12 @@
 - ``protocol``: ``typed`` (a saved config onto the schema) and ``resolve_protocol`` (method section 11).
 - ``motion``: ``forward_steps``, the filter's per-region margins from the env section.
 - ``run_dir``: the resolvers that name a run folder (and a sweep job's, with a unique suffix).
+- ``checks``: range checks of the values at start (``check_train_config``, ``check_range``, ``check_device``).
 
 Importing the package registers the schema and the resolvers (``schema.register_configs``).
 """
 
+from psp.config.checks import check_device, check_range, check_train_config
 from psp.config.motion import forward_steps
 from psp.config.protocol import Protocol, resolve_protocol, typed
 from psp.config.schema import (
@@ -30,5 +32,6 @@ from psp.config.schema import (
 __all__ = [
     "PROTOCOLS", "AlgoConfig", "CheckpointConfig", "EncoderConfig", "EvaluationConfig", "GAEConfig",
     "LoggerConfig", "ModelConfig", "PPOLossConfig", "PoseStatesConfig", "Protocol", "SafetyConfig",
-    "SafetyEncoderConfig", "TrainConfig", "forward_steps", "register_configs", "resolve_protocol", "typed",
+    "SafetyEncoderConfig", "TrainConfig", "check_device", "check_range", "check_train_config", "forward_steps",
+    "register_configs", "resolve_protocol", "typed",
 ]

@@ -12,6 +12,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from psp.config.schema import PROTOCOLS, TrainConfig
 
+# the base config alone is no recipe (conf/config.yaml sets protocol: null): each conf/experiment/*.yaml sets one
+NO_EXPERIMENT = ("no experiment chosen: add +experiment=individual human=<name> (or +experiment=crossval "
+                 "holdout=<name>, +experiment=smoke, +experiment=individual_cpu; conf/experiment/ lists them)")
+
 
 def typed(cfg: DictConfig | dict) -> DictConfig:
     """Merge ``cfg`` onto the ``TrainConfig`` schema: unknown keys and wrong types fail here
@@ -37,7 +41,10 @@ class Protocol:
 
 
 def resolve_protocol(cfg: DictConfig) -> Protocol:
-    """Check ``protocol``/``human``/``holdout`` against the anatomy's humans (``anatomy.humans``)."""
+    """Check ``protocol``/``human``/``holdout`` against the anatomy's humans (``anatomy.humans``); a config
+    without a protocol (no ``+experiment=...`` chosen) is refused with the override that fixes it."""
+    if cfg.protocol is None:
+        raise ValueError(NO_EXPERIMENT)
     if cfg.protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {cfg.protocol!r}")
     pool = [str(h) for h in (cfg.anatomy or {}).get("humans", [])]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import re
 import secrets
+from pathlib import Path
 
 from omegaconf import OmegaConf
 
@@ -26,8 +27,15 @@ def run_tag(protocol: str, human: str | None, holdout: str | None) -> str:
 
 
 def run_dir(resume: str | None, default: str) -> str:
-    """``resume`` (an existing run folder) when set, else the new run folder's pattern."""
-    return str(resume) if resume else default
+    """``resume`` (an existing run folder) when set, else the new run folder's pattern. A ``resume`` that is
+    not a run folder (no ``config.yaml`` there) is refused here, before Hydra creates the folder."""
+    if not resume:
+        return default
+    if not (Path(str(resume)) / "config.yaml").is_file():
+        what = "no config.yaml there" if Path(str(resume)).is_dir() else "no such folder"
+        raise FileNotFoundError(f"resume={resume}: {what}; give the folder of a run of python -m psp.train "
+                                "(it holds config.yaml and checkpoints/)")
+    return str(resume)
 
 
 def unique_suffix() -> str:

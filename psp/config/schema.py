@@ -204,7 +204,8 @@ class EvaluationConfig:
 class TrainConfig:
     """Root of ``conf/config.yaml``."""
 
-    protocol: str = "individual"  # individual | crossval | smoke
+    # individual | crossval | smoke, set by +experiment=...; null (conf/config.yaml's) = none chosen, refused
+    protocol: str | None = None
     human: str | None = None  # individual/smoke: the human to train and test on
     holdout: str | None = None  # crossval: the human to test on (train on the others)
     seed: int = 0

@@ -17,6 +17,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from psp.config.checks import check_device, check_range
 from psp.evaluation import atomic
 from psp.evaluation.config import FILTER_MODES
 
@@ -56,10 +57,22 @@ def _check(cfg: DictConfig) -> str:
     if cfg.pool and cfg.filter == "without":
         raise ValueError("pool=[...] changes the filter only, and filter=without evaluates no filter: "
                          "use filter=with or filter=both")
-    if cfg.episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+    if cfg.which not in ("last", "best"):
+        raise ValueError(f"which={cfg.which!r} is not a checkpoint of a run folder: use which=last or which=best")
+    for key in ("episodes", "num_envs", "figure_episodes"):
+        if cfg.get(key) is not None:
+            check_range(key, cfg.get(key), low=1, integer=True)
+    if cfg.get("grade_tolerance_mm") is not None:
+        check_range("grade_tolerance_mm", cfg.grade_tolerance_mm, low=0)
+    check_process(cfg)
     _check_filter_overrides(cfg)
     return modes[0]
+
+
+def check_process(cfg: DictConfig) -> None:
+    """``num_threads`` >= 1 and a ``device`` this machine has (before the process is set up with them)."""
+    check_range("num_threads", cfg.num_threads, low=1, integer=True)
+    check_device("device", cfg.device)
 
 
 def _check_filter_overrides(cfg: DictConfig) -> None:

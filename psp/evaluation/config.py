@@ -65,11 +65,28 @@ class EvaluateConfig:
     grade_tolerance_mm: float | None = None  # breach <= this is grade A; null = half a voxel
 
 
+def _check_source(run: str | None, checkpoint: str | None, gather: str | None) -> None:
+    """A one-line ``FileNotFoundError`` (a missing path) or ``ValueError`` (a file for a folder or the reverse)
+    naming the key and the path, unless each given path exists as what it names."""
+    for key, path, want_dir in (("run", run, True), ("gather", gather, True), ("checkpoint", checkpoint, False)):
+        if not path:
+            continue
+        p = Path(str(path))
+        if not p.exists():
+            raise FileNotFoundError(f"{key}={path}: no such {'folder' if want_dir else 'file'}")
+        if p.is_dir() != want_dir:
+            hint = ("give a run folder as run=... or a checkpoint file as checkpoint=..." if key != "gather"
+                    else "give the folder that holds the runs or evaluations")
+            raise ValueError(f"{key}={path} is a {'file' if want_dir else 'folder'}: {hint}")
+
+
 def _eval_dir(run: str | None, checkpoint: str | None, policy: str | None, human: Any,
               gather: str | None) -> str:
     """Base folder of an evaluation's output (Hydra's run dir adds a timestamp):
     <run>/evaluation, <run of the checkpoint>/evaluation, outputs/evaluate/<policy>__<human>,
-    <gather>/table2."""
+    <gather>/table2. A ``run``, ``checkpoint`` or ``gather`` path that does not exist (or is of the wrong kind) is
+    refused here, before Hydra creates a folder under it."""
+    _check_source(run, checkpoint, gather)
     if gather:
         return str(Path(gather) / "table2")
     if run:
@@ -81,6 +98,11 @@ def _eval_dir(run: str | None, checkpoint: str | None, policy: str | None, human
         return str(Path("outputs") / "evaluate" / p.stem)
     who = "+".join(human) if isinstance(human, (list, tuple)) or OmegaConf.is_list(human) else str(human)
     return str(Path("outputs") / "evaluate" / f"{policy or 'none'}__{who}")
+
+
+def eval_base(cfg: Any) -> Path:
+    """The folder a default evaluation folder (``<base>/<timestamp>-<4 hex>``) is created in, for ``cfg``."""
+    return Path(_eval_dir(cfg.run, cfg.checkpoint, cfg.policy, cfg.human, cfg.gather))
 
 
 def register_configs() -> None:

@@ -10,7 +10,9 @@ Under the folder (searched recursively):
 - any other ``results.csv`` (scripted references ``outputs/evaluate/gs_follower__Duke/...``, the
   jobs of a ``-m safety.lmbda=...`` multirun).
 
-Rows are de-duplicated by (source, policy, human, filter, lambda, role, seed), the newest file
+A results.csv that cannot be read (not text, other columns, values that do not parse) is named in the
+error when it is the only one, and otherwise left out with a warning (logged, and listed in table2.md's
+notes). Rows are de-duplicated by (source, policy, human, filter, lambda, role, seed), the newest file
 winning. When one (source, human) has "with_filter" rows at several lambdas (a lambda
 multirun), the one at the run's configured ``safety.lmbda`` stays "with_filter" (the smallest
 lambda when the run's config is not found) and the others become "sweep" rows of the trade-off.
@@ -21,6 +23,8 @@ a later gather does not read them back as inputs.
 from __future__ import annotations
 
 import argparse
+import csv
+import logging
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -35,6 +39,9 @@ from psp.training.checkpoints import checkpoint_path
 
 RESULTS_NAME = "results.csv"
 TABLE_NAME = "table2"
+KEY_COLUMNS = ("source", "policy", "human", "role", "filter")  # what rows are told apart by (with lmbda, seed)
+
+log = logging.getLogger("psp.evaluate")
 
 
 def find_run_folders(root: str | Path) -> list[Path]:
@@ -75,13 +82,48 @@ def _configured_lmbda(root: Path, source: str) -> float | None:
     return None
 
 
-def combine(files: list[Path], root: Path | None = None) -> list[dict]:
-    """De-duplicated summary rows of ``files`` (later files win), with lambda roles resolved."""
-    rows: dict[tuple, dict] = {}
+def read_results(path: str | Path) -> list[dict]:
+    """The rows of one results.csv, each with the columns ``combine`` reads; a one-line ``ValueError`` naming
+    the file and what is wrong with it otherwise (not text, not CSV, other columns, unreadable values)."""
+    try:
+        with open(path, newline="") as f:
+            header = next(csv.reader(f), [])
+        missing = [k for k in KEY_COLUMNS if k not in header]
+        if missing:
+            raise ValueError(f"no {', '.join(missing)} column (it has {', '.join(header[:8]) or 'none'})")
+        rows = read_csv(path)
+        for r in rows:
+            _key(r)  # the values the rows are combined by must parse (a short row's are None)
+    except (UnicodeDecodeError, csv.Error, ValueError, TypeError) as err:
+        reason = "not UTF-8 text" if isinstance(err, UnicodeDecodeError) else " ".join(str(err).split())
+        raise ValueError(f"{path} is not a psp results.csv: {reason}") from None
+    return rows
+
+
+def read_all(files: list[Path]) -> tuple[dict[Path, list[dict]], list[str]]:
+    """(rows of each readable file, one message per file ``read_results`` refused), in the order of ``files``."""
+    rows, problems = {}, []
     for f in files:
-        for r in read_csv(f):
-            if not all(k in r for k in ("source", "policy", "human", "role")):
-                raise ValueError(f"{f} is not a psp results.csv (columns {sorted(r)})")
+        try:
+            rows[f] = read_results(f)
+        except ValueError as err:
+            problems.append(str(err))
+    return rows, problems
+
+
+def combine(files: list[Path], root: Path | None = None) -> list[dict]:
+    """De-duplicated summary rows of ``files`` (later files win), with lambda roles resolved; ``ValueError``
+    naming the first file that is not a psp results.csv."""
+    rows, problems = read_all(files)
+    if problems:
+        raise ValueError(problems[0])
+    return _combine(rows, root)
+
+
+def _combine(per_file: Mapping[Path, list[dict]], root: Path | None) -> list[dict]:
+    rows: dict[tuple, dict] = {}
+    for file_rows in per_file.values():
+        for r in file_rows:
             rows[_key(r)] = r
     out = list(rows.values())
     filt: dict[tuple, list[dict]] = {}
@@ -134,17 +176,27 @@ def gather(root: str | Path, out_dir: str | Path | None = None, evaluate_missing
             f"gather={root}: no results.csv and no evaluable run folder found; train with python -m psp.train "
             f"(hydra.sweep.dir={root}) or evaluate with python -m psp.evaluate first"
         )
-    summary = combine(files, root)
-    paths = {
-        "csv": atomic.write_text(out / f"{TABLE_NAME}.csv", to_csv(summary, SUMMARY_COLUMNS)),
-    }
-    notes = [f"gathered from {len(files)} results files under {root}"]
-    if figures and any(r["role"] == "sweep" for r in summary):
-        from psp.evaluation.figures import plot_tradeoff
+    per_file, problems = read_all(files)
+    if not per_file:
+        raise ValueError(f"gather={root}: no readable results.csv: {'; '.join(problems)}")
+    notes = [f"gathered from {len(per_file)} results files under {root}"]
+    if problems:  # one bad file does not hide the rest; the table says which one it left out
+        log.warning("gather=%s: skipped %d unreadable results file(s): %s", root, len(problems), "; ".join(problems))
+        notes += [f"skipped: {p}" for p in problems]
+    summary = _combine(per_file, root)
+    paths: dict[str, Path] = {}
+    try:  # the figure first: a failure leaves none of the outputs
+        if figures and any(r["role"] == "sweep" for r in summary):
+            from psp.evaluation.figures import plot_tradeoff
 
-        paths["tradeoff"] = plot_tradeoff(summary, out / "tradeoff.png")
-    paths["markdown"] = atomic.write_text(out / f"{TABLE_NAME}.md",
-                                               results_markdown(summary, "Table 2 (gathered)", notes))
+            paths["tradeoff"] = plot_tradeoff(summary, out / "tradeoff.png")
+        paths["csv"] = atomic.write_text(out / f"{TABLE_NAME}.csv", to_csv(summary, SUMMARY_COLUMNS))
+        paths["markdown"] = atomic.write_text(out / f"{TABLE_NAME}.md",
+                                              results_markdown(summary, "Table 2 (gathered)", notes))
+    except BaseException:
+        for p in paths.values():
+            Path(p).unlink(missing_ok=True)
+        raise
     return summary, paths
 
 
@@ -160,4 +212,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from psp.training.cli import run_command
+
+    run_command(main)  # a user error: one line on stderr, exit status 2

@@ -9,6 +9,7 @@
 - ``resume``: a run's config before it starts (provenance, the overrides a resume accepts).
 - ``run_folder``: the run folder's layout, atomic writes, git provenance, logged metrics.
 - ``process``: torch threads and allocator settings of a run's process.
+- ``cli``: how a command fails: one line and exit status 2 for a user error, no folder left behind.
 
 Entry point: ``python -m psp.train`` (it runs the trainer, then ``psp.evaluation.after_training``).
 """

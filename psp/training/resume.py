@@ -6,6 +6,10 @@ on top (not ``resume``, not ``hydra.*``, no group choices, no ``+``/``~``), e.g.
 ``algo.total_frames``; what the networks read (the grids' box, cells and side convention)
 cannot change. The result is written as resume_<k>.yaml.
 
+The values are checked before anything is written (``psp.config.check_train_config``). A start that fails
+(``discard_failed_start``, called by ``python -m psp.train``) leaves nothing behind: a new run's folder is
+removed, a resume's files are put back as they were, unless training got as far as a checkpoint.
+
 The process takes the run folder exclusively (``psp.training.run_folder.claim_folder``: ``.lock``, held
 until ``release_run`` or exit): a second process on the same folder is refused, and so is a new run in a
 folder that already holds one (its config.yaml or checkpoints/) unless it is ``resume=`` of that folder.
@@ -14,16 +18,47 @@ folder that already holds one (its config.yaml or checkpoints/) unless it is ``r
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from psp.config import resolve_protocol, typed
+from psp.config import check_train_config, resolve_protocol, typed
 from psp.models.actor_critic import OBS_KEY
-from psp.training.checkpoints import CheckpointError, view_differences
+from psp.training.checkpoints import CheckpointError, checkpoint_path, view_differences
+from psp.training.cli import remove_outputs
 from psp.training.run_folder import FolderBusy, FolderLock, atomic_write_text, capture_git, claim_folder
 
 _HELD: dict[Path, FolderLock] = {}  # run folders this process owns (prepare_run .. release_run)
+# what a new run's start and training put into its folder (besides Hydra's bookkeeping): removed when it fails
+RUN_OUTPUTS = ("config.yaml", "git.txt", "git.diff", "metrics", "metrics.csv", "learning_curves.png", "wandb",
+               "checkpoints", "eval.json", "evaluations")
+
+
+@dataclass
+class _Start:
+    """What ``prepare_run`` did to a run folder, to undo it when the start fails (``discard_failed_start``)."""
+
+    new: bool  # a new run (the folder held no run before), not a resume
+    checkpoint: tuple | None  # (mtime_ns, size) of checkpoints/last.pt when the process took the folder
+    written: dict[Path, bytes | None] = field(default_factory=dict)  # file -> its content before (None: new)
+
+
+_STARTS: dict[Path, _Start] = {}
+
+
+def _stamp(run_dir: Path) -> tuple | None:
+    last = checkpoint_path(run_dir, "last")
+    return (last.stat().st_mtime_ns, last.stat().st_size) if last.is_file() else None
+
+
+def _remember(run_dir: Path, *names: str) -> None:
+    """Keep the current content of ``run_dir/<name>`` (None when absent) before this process overwrites it."""
+    start = _STARTS.get(Path(run_dir).resolve())
+    for name in names:
+        path = run_dir / name
+        if start is not None and path not in start.written:
+            start.written[path] = path.read_bytes() if path.is_file() else None
 
 
 def claim_run(run_dir: Path, resume: bool) -> FolderLock:
@@ -43,6 +78,32 @@ def claim_run(run_dir: Path, resume: bool) -> FolderLock:
                              f"resume={run_dir}, or start a new run in another folder (leave hydra.run.dir unset, "
                              "or give a new hydra.run.dir=...)")
     return lock
+
+
+def discard_failed_start(run_dir: Path) -> bool:
+    """Undo what this process did to ``run_dir`` when its run failed before writing a checkpoint: a new run's
+    folder is removed (its start files, metrics and Hydra's bookkeeping; anything else stays), a resume's
+    ``resume_<k>.yaml`` is removed and its git provenance put back. Nothing is done when this process never
+    took the folder (it was refused: another process's or another run's), when another process holds it now,
+    or when training wrote a checkpoint. Returns whether anything was undone."""
+    run_dir = Path(run_dir)
+    release_run(run_dir)
+    start = _STARTS.pop(run_dir.resolve(), None)
+    if start is None or not run_dir.is_dir() or _stamp(run_dir) != start.checkpoint:
+        return False
+    try:
+        lock = claim_folder(run_dir, "run folder")  # after release_run: make sure no one else came in meanwhile
+    except FolderBusy:
+        return False
+    with lock:
+        for path, before in start.written.items():
+            if before is None:
+                path.unlink(missing_ok=True)
+            else:
+                atomic_write_text(path, before.decode("utf-8"))
+        if start.new:
+            remove_outputs(run_dir, RUN_OUTPUTS)
+    return True
 
 
 def release_run(run_dir: Path) -> None:
@@ -77,6 +138,7 @@ def prepare_run(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -
         raise ValueError(f"resume={cfg.resume} and init_from={cfg.init_from} exclude each other: resume "
                          "continues a run in its folder, init_from starts a new run from another's weights")
     claim_run(run_dir, resume=bool(cfg.resume))  # creates the folder
+    _STARTS[Path(run_dir).resolve()] = _Start(new=not cfg.resume, checkpoint=_stamp(Path(run_dir)))
     try:
         return _prepare(cfg, run_dir, overrides)
     except BaseException:
@@ -88,6 +150,8 @@ def _prepare(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]) -> DictCo
     if not cfg.resume:
         cfg = typed(cfg)
         resolve_protocol(cfg)  # fail before any heavy work
+        check_train_config(cfg)
+        _remember(run_dir, "config.yaml", "git.txt", "git.diff")
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         capture_git(run_dir)
         return cfg
@@ -107,7 +171,9 @@ def _prepare(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]) -> DictCo
     if diff:
         raise ValueError(f"on resume the grids the networks read cannot change (saved vs now: {diff}); drop those "
                          "env overrides, or start a new run from this one's weights with init_from=<run folder>")
+    check_train_config(cfg)
     k = len(list(run_dir.glob("resume_*.yaml"))) + 1
+    _remember(run_dir, f"resume_{k}.yaml", "git.txt", "git.diff")
     atomic_write_text(run_dir / f"resume_{k}.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     capture_git(run_dir)  # overwrites git.txt/git.diff with the code that continues the run
     return cfg

@@ -1,5 +1,5 @@
 """Run and sweep folder names (conf/config.yaml, conf/evaluate.yaml, psp.config.run_dir): no two runs, sweep jobs
-or evaluations get the same folder (issue 21, item 2)."""
+or evaluations get the same folder."""
 
 from __future__ import annotations
 
@@ -56,15 +56,18 @@ def test_two_default_run_dirs_in_the_same_second_differ():
     assert cfgs[0].hydra.sweep.dir != cfgs[1].hydra.sweep.dir
 
 
-def test_resume_keeps_its_folder():
-    assert _compose("config", ["+experiment=smoke", "resume=runs/x"]).hydra.run.dir == "runs/x"
+def test_resume_keeps_its_folder(tmp_path):
+    (tmp_path / "config.yaml").write_text("seed: 0\n")
+    assert _compose("config", ["+experiment=smoke", f"resume={tmp_path}"]).hydra.run.dir == str(tmp_path)
 
 
-def test_two_default_evaluation_dirs_in_the_same_second_differ():
-    dirs = [_compose("evaluate", ["run=runs/r1"]).hydra.run.dir for _ in range(2)]
+def test_two_default_evaluation_dirs_in_the_same_second_differ(tmp_path):
+    for r in ("r1", "a", "b"):
+        (tmp_path / r).mkdir()
+    dirs = [_compose("evaluate", [f"run={tmp_path / 'r1'}"]).hydra.run.dir for _ in range(2)]
     assert dirs[0] != dirs[1]
     for d in dirs:
-        assert re.fullmatch(r"runs/r1/evaluation/\d{8}-\d{6}-[0-9a-f]{4}", d), d
-    jobs = {_compose("evaluate", [f"run=runs/{r}", "safety.lmbda=1"], num).hydra.sweep.subdir
+        assert re.fullmatch(rf"{tmp_path}/r1/evaluation/\d{{8}}-\d{{6}}-[0-9a-f]{{4}}", d), d
+    jobs = {_compose("evaluate", [f"run={tmp_path / r}", "safety.lmbda=1"], num).hydra.sweep.subdir
             for num, r in enumerate(("a", "b"))}
     assert jobs == {"0-safety.lmbda=1", "1-safety.lmbda=1"}  # run= is excluded from the name: the number differs

@@ -1,5 +1,5 @@
 """psp.evaluate's filter overrides: a non-finite or negative lambda, or a non-finite margin, is refused
-before any checkpoint is read, with the key named (issue 21, item 1: the filter fails closed)."""
+before any checkpoint is read, with the key named (the filter fails closed)."""
 
 from __future__ import annotations
 

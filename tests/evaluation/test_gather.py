@@ -71,3 +71,33 @@ def test_empty_folder_fails_clearly(tmp_path):
         gather(tmp_path)
     with pytest.raises(FileNotFoundError, match="no such folder"):
         gather(tmp_path / "nope")
+
+
+def _results(folder, *rows):
+    folder.mkdir(parents=True)
+    (folder / "results.csv").write_text(to_csv(list(rows) or [_row()], SUMMARY_COLUMNS))
+    return folder / "results.csv"
+
+
+@pytest.mark.parametrize("content, reason", [
+    (b"\xff\xfe\x00garbage\x9c\x80", "not UTF-8 text"),
+    (b"name,value\nx,1\n", "no source, policy, human, role, filter column"),
+    (b"source,policy,human,role,filter\nr,agent,Duke,with_filter,yes\n", "could not convert string to float: .yes."),
+])
+def test_one_corrupt_results_file_is_named_and_the_rest_gathered(tmp_path, caplog, content, reason):
+    _results(tmp_path / "good")
+    bad = tmp_path / "bad" / "results.csv"
+    bad.parent.mkdir()
+    bad.write_bytes(content)
+    with pytest.raises(ValueError, match=rf"^{bad} is not a psp results.csv: {reason}"):
+        combine([bad])
+    with caplog.at_level("WARNING", logger="psp.evaluate"):
+        summary, paths = gather(tmp_path, figures=False)
+    assert len(summary) == 1 and summary[0]["safe_rate_pct"] == 90.0  # the intact file's row
+    assert f"skipped 1 unreadable results file(s): {bad} is not a psp results.csv" in caplog.text
+    assert f"skipped: {bad}" in paths["markdown"].read_text()
+    # the corrupt file alone: refused, naming it, and nothing written
+    only = tmp_path / "bad"
+    with pytest.raises(ValueError, match=rf"gather={only}: no readable results.csv: {bad} is not a psp results.csv"):
+        gather(only, figures=False)
+    assert not (only / "table2").exists()

@@ -1,4 +1,4 @@
-"""An evaluation's results are written as one set into a folder of its own (issue 21, item 2)."""
+"""An evaluation's results are written as one set into a folder of its own."""
 
 from __future__ import annotations
 

@@ -84,7 +84,7 @@ def test_csv_round_trip(tmp_path):
 
 
 def test_table_columns():
-    # the columns of issue 6: Table 2 + angle, entry point, grades, interventions, episode cost
+    # the columns: Table 2 + angle, entry point, grades, interventions, episode cost
     for c in ("safe_rate_pct", "penetration_mm", "damage_mm", "ideal_penetration_mm", "ideal_damage_mm",
               "angle_rad", "entry_distance_mm", "intervention_rate_pct", "episode_cost",
               *(f"grade_{g}_pct" for g in GRADES)):

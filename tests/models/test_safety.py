@@ -254,7 +254,7 @@ def test_pooled_safety_members_read_their_own_grid():
         PooledSafety([])
 
 
-# --- fail closed: a non-finite mean, spread, lambda or margin intervenes or is refused (issue 21, item 1) ---
+# --- fail closed: a non-finite mean, spread, lambda or margin intervenes or is refused ---
 
 
 def test_filter_with_a_nan_head_intervenes_on_those_rows_only():

@@ -101,7 +101,7 @@ def test_learns_to_drill_safely_on_an_easy_variant(tmp_path, monkeypatch):
     assert result["safe_penetration_mm"] > max(0.25 * gs, initial["safe_penetration_mm"] + 10.0)
 
 
-# --- a non-finite loss or weight stops training; last.pt keeps the last good weights (issue 21, item 1) ---
+# --- a non-finite loss or weight stops training; last.pt keeps the last good weights ---
 
 SHORT = ("+experiment=smoke", "algo.total_frames=1536", "checkpoint.every_batches=1", "logger.mode=disabled",
          "logger.progress_bar=false")

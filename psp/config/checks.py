@@ -1,0 +1,78 @@
+"""Range checks of a command's values at start, before any heavy work.
+
+Each check refuses one key with a one-line ``ValueError`` that names the key, the value and the allowed
+range, e.g. ``algo.gae.gamma=1.5 is out of range: allowed 0 < algo.gae.gamma <= 1``. ``check_train_config``
+covers the training config (``TrainConfig``); the evaluation's entry uses ``check_range`` and
+``check_device`` for its own keys. Checks that need the env (``algo.frames_per_batch`` a multiple of its
+batch size) stay with the trainer, which builds it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+INF = math.inf
+
+
+def _range_text(key: str, low: float, high: float, low_open: bool, high_open: bool) -> str:
+    """``0 < key <= 1``, ``key >= 1``, ``key < 5``: the allowed range in words a user can copy."""
+    if high == INF and low == -INF:
+        return f"a finite {key}"
+    if high == INF:
+        return f"{key} {'>' if low_open else '>='} {low:g}"
+    if low == -INF:
+        return f"{key} {'<' if high_open else '<='} {high:g}"
+    return f"{low:g} {'<' if low_open else '<='} {key} {'<' if high_open else '<='} {high:g}"
+
+
+def check_range(key: str, value: Any, low: float = -INF, high: float = INF, low_open: bool = False,
+                high_open: bool = False, integer: bool = False) -> float:
+    """``value`` as a number when it lies in the range (``low``/``high``, each end open or closed), else a
+    ``ValueError`` naming ``key``, ``value`` and the range. NaN and infinity never are; ``integer``: a whole
+    number. ``low``/``high`` at infinity: no bound on that side."""
+    allowed = _range_text(key, low, high, low_open, high_open) + (", a whole number" if integer else "")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key}={value!r} is not a number: allowed {allowed}") from None
+    above = x > low if low_open else x >= low
+    below = x < high if high_open else x <= high
+    if not (math.isfinite(x) and above and below) or (integer and not x.is_integer()):
+        raise ValueError(f"{key}={value!r} is out of range: allowed {allowed}")
+    return x
+
+
+def check_device(key: str, device: Any) -> torch.device:
+    """``device`` as a torch device; a ``ValueError`` for a name torch does not know, or a CUDA device on a
+    machine without CUDA (or without that many GPUs)."""
+    try:
+        dev = torch.device(str(device))
+    except (RuntimeError, ValueError):
+        raise ValueError(f"{key}={device!r} is not a torch device: use {key}=cpu or {key}=cuda[:N]") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{key}={device!r} but CUDA is not available on this machine: use {key}=cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{key}={device!r} but this machine has {torch.cuda.device_count()} CUDA device(s): "
+                             f"use {key}=cuda:0 .. cuda:{torch.cuda.device_count() - 1}, or {key}=cpu")
+    return dev
+
+
+def check_train_config(cfg: Any) -> None:
+    """Refuse a training config (a typed ``TrainConfig``) whose values cannot train, before anything is built
+    or written: the first bad key raises (``check_range``, ``check_device``)."""
+    a, ck, lg, ev = cfg.algo, cfg.checkpoint, cfg.logger, cfg.evaluation
+    whole = {"algo.total_frames": a.total_frames, "algo.frames_per_batch": a.frames_per_batch,
+             "algo.minibatch_size": a.minibatch_size, "algo.ppo_epochs": a.ppo_epochs,
+             "checkpoint.every_batches": ck.every_batches, "logger.log_every_batches": lg.log_every_batches,
+             "evaluation.episodes": ev.episodes, "evaluation.num_envs": ev.num_envs, "num_threads": cfg.num_threads}
+    for key, value in whole.items():
+        check_range(key, value, low=1, integer=True)
+    check_range("algo.gae.gamma", a.gae.gamma, 0, 1, low_open=True)
+    check_range("algo.gae.lmbda", a.gae.lmbda, 0, 1)
+    for key, value in (("algo.lr", a.lr), ("safety.lr", cfg.safety.lr)):
+        check_range(key, value, 0, low_open=True)
+    check_device("device", cfg.device)
