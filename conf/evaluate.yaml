@@ -15,17 +15,18 @@ checkpoint: null
 which: last              # last | best
 policy: null             # gs_follower | random
 human: null              # null = the run's test human; a name or a list [Duke, Ella]
-episodes: 200            # per policy and human (method section 10)
+episode_set: null        # validation | test: the run's episode set (episodes.*); null = validation (custom: seed=)
+episodes: null           # per policy and human; null = the set's (validation 400, test 200: method section 10)
 num_envs: null           # drills per batch; null = all episodes in one batch
-seed: 1000               # start poses, instances, noise: the same episodes for every policy
+seed: null               # a custom seed (rows record episode_set custom); null = the set's; shared by every policy
 deterministic: true      # argmax actions
 filter: both             # both | without | with
 lambdas: []              # extra filter lambdas (trade-off table + plot), e.g. [0,0.5,1,2,4]
 safety:                  # filter overrides on top of the checkpoint's (null = keep)
   lmbda: null
   margin: null
-  margin_mode: null      # constant | forward_step
-  side_guard: null       # true: also back out of sideways / turning steps with the tip out of bone, the shaft in it
+  margin_mode: null      # constant | max_step | true_region (ablation: reads the true tip region)
+  true_side_guard: null  # true: the ablation that backs out of sideways / turning steps, read from the true state
 references: []           # scripted policies on the same episodes, e.g. [gs_follower,random]
 pool: []                 # run folders (their <which>.pt) / checkpoints whose safety ensembles join the filter (heads pooled), e.g. [runs/B]
 device: cpu

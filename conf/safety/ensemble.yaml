@@ -26,8 +26,10 @@ epochs: 1                  # ensemble passes over each batch
 expectile: 0.5             # l_safe expectile regressed: 0.5 = mean (MSE); < 0.5 conservative
 quantile: null             # l_safe quantile regressed instead (pinball loss), e.g. 0.02; null = squared loss
 lmbda: 1.0                 # filter: backward where mean - lmbda * std < margin
-margin: 0.0                # mm; 0 = the paper's rule (forward_step mode: added to the step, a noise buffer)
-margin_mode: constant      # constant | forward_step (margin = forward step of the tip's region + margin)
-side_guard: false          # filter: also back out of sideways / turning steps while the tip is out of bone and the shaft in it
+margin: 0.0                # mm; 0 = the paper's rule (max_step / true_region: added to the step, a noise buffer)
+# constant | max_step (largest forward step over the regions + margin; run-time information only) |
+# true_region (ablation: the forward step of the tip's true region + margin, read from the simulator)
+margin_mode: constant
+true_side_guard: false     # ablation (reads the true state): back out of side / turning steps, tip out, shaft in bone
 filter_during_training: false
 eval_lmbdas: []            # extra lambdas evaluated at the end (no retraining)

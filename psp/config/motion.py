@@ -7,7 +7,8 @@ from omegaconf import DictConfig
 
 def forward_steps(cfg: DictConfig) -> list[float]:
     """Forward step (mm) per tip region (air, soft, cortical, cancellous) from the env's motion
-    table (``env.motion_scale``, else the simulator's default), for ``safety.margin_mode=forward_step``."""
+    table (``env.motion_scale``, else the simulator's default), for ``safety.margin_mode`` max_step (the
+    largest of them) and true_region (the tip region's)."""
     table = cfg.env.get("motion_scale") if cfg.env is not None else None
     if table is None:
         from psp.sim.config import MOTION_SCALE

@@ -8,8 +8,9 @@ checkpoint, and the filter's verdict on the action "forward" is scored against t
 
 For each drawn state with the tip in bone (cortical or cancellous), with step = the forward step
 of the tip's region (method section 4, ``psp.config.forward_steps``), t = the filter's threshold there
-(``SafetyFilter.threshold``: the step plus the buffer in forward-step mode, else the constant
-margin) and l = the true l_safe (mm):
+(``SafetyFilter.threshold``: the constant margin, the largest step plus the buffer in max_step
+mode, the region's step plus the buffer in the true_region ablation) and l = the true l_safe (mm);
+the true region and l_safe only score the filter here, its rule reads them only in the ablations:
 
     edge    0 < l <= step          still safe, but a noiseless forward step ends unsafe (l_safe
                                    is the smallest unsafe translation, exact along the axis with
@@ -66,7 +67,7 @@ class NearWallStates:
         mean, std: float[N] the ensemble's m and s (mm).
         step: float[N] forward step of the tip's region (mm).
         td: TensorDict [N] of the states besides their observation: "safe_distance" (the truth)
-            and what the filter's rule reads besides m and s ("tip_region", "penetration_mm").
+            and the true state the ablations' rules read ("tip_region", "penetration_mm").
     """
 
     drawn: int

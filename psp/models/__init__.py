@@ -5,7 +5,9 @@ from psp.models.encoder import GridEncoder, mlp
 from psp.models.factory import Agent, make_agent
 from psp.models.safety import (
     BACKWARD_ACTION,
+    MARGIN_MODES,
     EnsembleLinear,
+    FilterSettings,
     PooledSafety,
     SafetyEnsemble,
     SafetyFilter,
@@ -15,11 +17,13 @@ from psp.models.safety import (
 
 __all__ = [
     "BACKWARD_ACTION",
+    "MARGIN_MODES",
     "NUM_ACTIONS",
     "FEATURES_KEY",
     "ActorCritic",
     "Agent",
     "EnsembleLinear",
+    "FilterSettings",
     "GridEncoder",
     "PooledSafety",
     "SafetyEnsemble",

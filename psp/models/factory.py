@@ -34,7 +34,8 @@ class Agent:
     """The trained parts and the filter.
 
     Attributes:
-        actor: "observation" -> "features", "logits", "action", "action_log_prob".
+        actor: "observation" -> "features", "logits", "action", "action_log_prob" (reads the
+            observation grid only: ``actor.in_keys``).
         critic: the value network as the PPO loss runs it (see ``ActorCritic.critic``).
         value: "observation" -> "state_value" on its own (GAE).
         ensemble: the ``SafetyEnsemble`` nn.Module (trained by ``SafetyEnsembleLoss``).
@@ -57,7 +58,7 @@ class Agent:
 
     def with_filter(self, **changes) -> Agent:
         """This agent with a new filter whose settings are this one's with ``changes``
-        (``FilterSettings`` fields: lmbda, margin, margin_by_region, side_guard), on the
+        (``FilterSettings`` fields: lmbda, margin, margin_mode, forward_steps, true_side_guard), on the
         ensemble's device; the networks are shared, this agent's filter is unchanged."""
         device = next(self.ensemble.parameters()).device
         return dataclasses.replace(self, filter=self.filter.replace(**changes).to(device))
@@ -83,9 +84,10 @@ def make_agent(
         model: ``ModelConfig``-like section (encoder, actor_hidden, critic_hidden,
             share_encoder, activation, action_prior).
         safety: ``SafetyConfig``-like section (num_heads, hidden, activation, share_encoder,
-            encoder, scale_mm, lmbda, margin, margin_mode, ...).
-        margin_by_region: forward step (mm) per tip-region index, needed when
-            ``safety.margin_mode == "forward_step"``.
+            encoder, scale_mm, lmbda, margin, margin_mode, true_side_guard, ...).
+        margin_by_region: forward step (mm) per tip-region index (``psp.config.forward_steps``), the
+            filter's ``FilterSettings.forward_steps``: needed by ``safety.margin_mode`` max_step (its
+            largest entry) and true_region (the entry of the tip's true region).
         safety_grid_shape: cells of the grid the ensemble reads (``safety.obs_key``, e.g. the
             env's fine view); None = ``grid_shape`` (the ensemble reads the actor's view).
     """
@@ -129,18 +131,9 @@ def make_agent(
         scale_mm=float(safety.scale_mm),
         detach_features=bool(safety.share_encoder),
     )
-    if safety.margin_mode == "constant":
-        table = None
-    elif safety.margin_mode == "forward_step":
-        if margin_by_region is None:
-            raise ValueError(
-                "safety.margin_mode=forward_step needs the forward step of every tip region "
-                "(margin_by_region); the training script reads it from the env"
-            )
-        table = list(margin_by_region)
-    else:
-        raise ValueError(f"safety.margin_mode must be 'constant' or 'forward_step', got {safety.margin_mode!r}")
-    filt = SafetyFilter(FilterSettings(lmbda=float(safety.lmbda), margin=float(safety.margin), margin_by_region=table,
-                                       side_guard=bool(getattr(safety, "side_guard", False))))
+    filt = SafetyFilter(FilterSettings(
+        lmbda=float(safety.lmbda), margin=float(safety.margin), margin_mode=str(safety.margin_mode),
+        forward_steps=None if margin_by_region is None else list(margin_by_region),
+        true_side_guard=bool(getattr(safety, "true_side_guard", False))))
     return Agent(actor=ac.actor, critic=ac.critic, value=ac.value, ensemble=ensemble,
                  safety=make_safety_module(ensemble, safety_key), filter=filt)

@@ -2,9 +2,12 @@
 
 K fully connected heads on a CNN feature extractor regress the safe distance l_safe (mm, the
 forward translation left before the drill becomes unsafe). Their mean m and standard deviation
-s drive the filter: where ``m - lmbda * s < margin`` the action becomes "backward". The filter
-fails closed: a non-finite mean, spread or margin means "backward" too (``allows``), and a
-non-finite or negative lambda, or a non-finite margin, is refused (``check_filter_value``).
+s drive the filter: where ``m - lmbda * s < margin`` the action becomes "backward". By default
+it reads only what the system has at run time: the robot's command and the ensemble's outputs on
+the observation grid(s); the rules that read the simulator's true state are ablations whose names
+say "true" (``margin_mode="true_region"``, ``true_side_guard``). The filter fails closed: a
+non-finite mean, spread or margin means "backward" too (``allows``), and a non-finite or negative
+lambda, or a non-finite margin, is refused (``check_filter_value``).
 """
 
 from __future__ import annotations
@@ -218,59 +221,87 @@ def allows(mean: torch.Tensor, std: torch.Tensor, lmbda: float, margin: torch.Te
     return torch.isfinite(lower) & torch.isfinite(margin) & (lower >= margin)
 
 
+#: the filter's margin rules (``safety.margin_mode``): "constant" (``margin``), "max_step" (the largest
+#: forward step over the tip regions + ``margin``: reads nothing of the true state) and "true_region" (the
+#: forward step of the tip's true region + ``margin``: an ablation that reads the simulator's ``tip_region``)
+MARGIN_MODES: tuple[str, ...] = ("constant", "max_step", "true_region")
+
+
+def check_margin_mode(key: str, value) -> str:
+    """``value`` if it is one of ``MARGIN_MODES``, else a one-line ``ValueError`` naming ``key``, the value
+    and the modes (a saved config's earlier names are translated before, ``psp.config.renamed``)."""
+    if value in MARGIN_MODES:
+        return str(value)
+    raise ValueError(f"{key}={value!r} is refused: choose one of {', '.join(MARGIN_MODES)} "
+                     "(true_region: the ablation that reads the true tip region)")
+
+
 @dataclass(frozen=True)
 class FilterSettings:
     """The safety filter's rule (method section 9), one immutable value.
 
     Attributes:
         lmbda: lambda of ``m - lmbda * s < margin`` (the config's ``safety.lmbda``).
-        margin: the constant margin in mm (0 = the paper's rule), or with ``margin_by_region`` the
-            buffer added to the region's margin.
-        margin_by_region: margin (mm) per tip-region index (e.g. the region's forward step,
-            ``psp.config.forward_steps``), or None for the constant margin.
-        side_guard: also replace sideways and turning steps while the tip is out of bone and the
-            shaft in it (``SafetyFilter``; not in the method).
+        margin: mm; the constant margin (0 = the paper's rule) in mode "constant", else the buffer
+            added to the step margin (the forward step's motion noise, e.g. 0.5 mm).
+        margin_mode: one of ``MARGIN_MODES`` (``safety.margin_mode``).
+        forward_steps: forward step (mm) per tip-region index (air, soft, cortical, cancellous;
+            ``psp.config.forward_steps``), needed by "max_step" and "true_region"; None without them.
+        true_side_guard: the ablation that also replaces sideways and turning steps while the tip is
+            out of bone and the shaft in it, read from the true ``tip_region`` and ``penetration_mm``
+            (``SafetyFilter``; not in the method).
     """
 
     lmbda: float = 1.0
     margin: float = 0.0
-    margin_by_region: tuple[float, ...] | None = None
-    side_guard: bool = False
+    margin_mode: str = "constant"
+    forward_steps: tuple[float, ...] | None = None
+    true_side_guard: bool = False
 
     def __post_init__(self) -> None:
-        table = self.margin_by_region
+        steps = self.forward_steps
         # refused here, whoever builds the settings (config, evaluation overrides, diagnose, replace);
-        # a non-finite margin_by_region entry is accepted: that region then always intervenes
+        # a non-finite forward_steps entry is accepted: the filter then intervenes wherever it is used
         object.__setattr__(self, "lmbda", check_filter_value("safety.lmbda", self.lmbda))
         object.__setattr__(self, "margin", check_filter_value("safety.margin", self.margin))
-        object.__setattr__(self, "margin_by_region", None if table is None else tuple(float(x) for x in table))
-        object.__setattr__(self, "side_guard", bool(self.side_guard))
+        object.__setattr__(self, "margin_mode", check_margin_mode("safety.margin_mode", self.margin_mode))
+        object.__setattr__(self, "forward_steps", None if steps is None else tuple(float(x) for x in steps))
+        object.__setattr__(self, "true_side_guard", bool(self.true_side_guard))
+        if self.margin_mode != "constant" and not self.forward_steps:
+            raise ValueError(f"safety.margin_mode={self.margin_mode} needs the forward step of every tip region "
+                             "(FilterSettings.forward_steps, psp.config.forward_steps of the env section)")
 
 
 class SafetyFilter(TensorDictModuleBase):
     """Replace the actor's action by "backward" where the ensemble is not sure it is safe.
 
     Rule (method section 9), set by one ``FilterSettings`` (default: the paper's, lambda 1, margin 0;
-    ``replace`` gives a filter with other settings): intervene where ``m - lmbda * s < margin``,
-    with m = "safety_mean", s = "safety_std" (mm), and wherever m, s or the margin is not finite
-    (fail closed: ``allows`` is the one rule, intervene = not allowed). ``margin`` is either one
-    number (0 = the paper's rule) or, when ``margin_by_region`` is given, the margin of the tip's
-    current region (e.g. the forward step of that region, so the filter acts before the step that
-    would break through) plus ``margin`` (a buffer for the step's motion noise, e.g. 0.5 mm); the
-    region index is read from ``region_key``.
+    ``replace`` gives a filter with other settings): intervene where ``m - lmbda * s < t``, with
+    m = "safety_mean", s = "safety_std" (mm), and wherever m, s or t is not finite (fail closed:
+    ``allows`` is the one rule, intervene = not allowed). The threshold t (mm) by ``margin_mode``:
 
-    ``side_guard`` (not in the method; off by default) also replaces the sideways and turning
-    actions (2-9) while the tip is out of bone (air or soft tissue) but the shaft is in
-    cancellous bone (``penetration_key`` > 0 mm): the motion table scales a step by the tip's
-    region, so such a drill, its tip just past the far cortex, moves 0.4 mm / 0.01 rad and
-    levers its shaft out of the bone, a breakthrough that no forward distance foresees.
+        constant      t = margin                        (0 = the paper's rule)
+        max_step      t = max_r step_r + margin         (no forward step of any region can end unsafe
+                                                         where m - lmbda * s is a true lower bound)
+        true_region   t = step_{region} + margin        (ablation: the region read from ``region_key``,
+                                                         the simulator's true tip region)
+
+    The run-time filter (constant or max_step, no true side guard) reads only the robot's own command
+    and the ensemble's outputs, which the ensemble computes from the observation grid(s).
+
+    ``true_side_guard`` (an ablation, not in the method; off by default) also replaces the sideways
+    and turning actions (2-9) while the tip is out of bone (air or soft tissue) but the shaft is in
+    cancellous bone (``penetration_key`` > 0 mm), both read from the true state: the motion table
+    scales a step by the tip's region, so such a drill, its tip just past the far cortex, moves
+    0.4 mm / 0.01 rad and levers its shaft out of the bone, a breakthrough that no forward distance
+    foresees.
 
     Reads "action" int64[*B], "safety_mean" and "safety_std" float[*B, 1] (and ``region_key``
-    int[*B] or [*B, 1] in region mode or with the side guard, and ``penetration_key``
-    float[*B, 1] with the side guard). Writes "action" (filtered), "action_unfiltered" (the
-    actor's choice) and "filter_intervened" bool[*B] (either rule). With ``update_log_prob``
-    and "logits" in the tensordict, "action_log_prob" is recomputed for the executed action
-    (only matters when the filter runs during training).
+    int[*B] or [*B, 1] in true_region mode or with the true side guard, and ``penetration_key``
+    float[*B, 1] with the true side guard): ``in_keys``. Writes "action" (filtered),
+    "action_unfiltered" (the actor's choice) and "filter_intervened" bool[*B] (either rule). With
+    ``update_log_prob`` and "logits" in the tensordict, "action_log_prob" is recomputed for the
+    executed action (only matters when the filter runs during training).
     """
 
     def __init__(
@@ -288,11 +319,11 @@ class SafetyFilter(TensorDictModuleBase):
         self.backward_action = int(backward_action)
         self.update_log_prob = bool(update_log_prob)
         self.penetration_key = penetration_key
-        table = settings.margin_by_region
-        self.register_buffer("margin_by_region", None if table is None else torch.tensor(table, dtype=torch.float32))
-        reads_region = table is not None or settings.side_guard
+        steps = settings.forward_steps
+        self.register_buffer("forward_steps", None if steps is None else torch.tensor(steps, dtype=torch.float32))
+        reads_region = settings.margin_mode == "true_region" or settings.true_side_guard
         self.in_keys = (["action", "safety_mean", "safety_std"] + ([region_key] if reads_region else [])
-                        + ([penetration_key] if settings.side_guard else []))
+                        + ([penetration_key] if settings.true_side_guard else []))
         self.out_keys = ["action", "action_unfiltered", "filter_intervened"]
 
     @property
@@ -302,13 +333,18 @@ class SafetyFilter(TensorDictModuleBase):
 
     @property
     def margin(self) -> float:
-        """``settings.margin`` (mm): the constant margin, or the buffer on the region's."""
+        """``settings.margin`` (mm): the constant margin, or the buffer on the step margin."""
         return self.settings.margin
 
     @property
-    def side_guard(self) -> bool:
-        """``settings.side_guard``: the sideways / turning rule is on."""
-        return self.settings.side_guard
+    def margin_mode(self) -> str:
+        """``settings.margin_mode``: constant | max_step | true_region."""
+        return self.settings.margin_mode
+
+    @property
+    def true_side_guard(self) -> bool:
+        """``settings.true_side_guard``: the sideways / turning rule on the true state is on."""
+        return self.settings.true_side_guard
 
     def replace(self, **changes) -> SafetyFilter:
         """A new filter with ``changes`` (``FilterSettings`` fields, e.g. ``lmbda=2.0``) applied to
@@ -317,27 +353,30 @@ class SafetyFilter(TensorDictModuleBase):
         new = SafetyFilter(dataclasses.replace(self.settings, **changes), region_key=self.region_key,
                            backward_action=self.backward_action, update_log_prob=self.update_log_prob,
                            penetration_key=self.penetration_key)
-        return new if self.margin_by_region is None else new.to(self.margin_by_region.device)
+        return new if self.forward_steps is None else new.to(self.forward_steps.device)
 
     @property
     def margin_label(self) -> str:
-        """"0.5" (constant), "forward_step" or "forward_step+0.5" (the step plus a buffer); with
-        " side_guard" appended when the side guard is on."""
-        if self.margin_by_region is None:
+        """The rule's name in results.csv and eval.json: "0.5" (constant), "max_step" or "max_step+0.5",
+        "true_region" or "true_region+0.5" (the step plus a buffer); " true_side_guard" appended when on."""
+        if self.margin_mode == "constant":
             label = f"{self.margin:g}"
         else:
-            label = "forward_step" if self.margin == 0 else f"forward_step{self.margin:+g}"
-        return f"{label} side_guard" if self.side_guard else label
+            label = self.margin_mode if self.margin == 0 else f"{self.margin_mode}{self.margin:+g}"
+        return f"{label} true_side_guard" if self.true_side_guard else label
 
     def _per_sample(self, td: TensorDictBase, key: str) -> torch.Tensor:
         value = td.get(key)
         return value.squeeze(-1) if value.dim() == td.batch_dims + 1 else value
 
     def threshold(self, td: TensorDictBase) -> torch.Tensor | float:
-        """float[*B] per-sample margin (region mode: the region's + ``margin``) or the constant margin."""
-        if self.margin_by_region is None:
+        """The margin t (mm): a float (constant), a 0-dim tensor (max_step: NaN if any step is) or
+        float[*B] per sample (true_region: the tip region's step, read from ``td``), ``margin`` added."""
+        if self.margin_mode == "constant":
             return self.margin
-        return self.margin_by_region[self._per_sample(td, self.region_key).long()] + self.margin
+        if self.margin_mode == "max_step":
+            return self.forward_steps.max() + self.margin  # torch's max propagates a NaN entry: fail closed
+        return self.forward_steps[self._per_sample(td, self.region_key).long()] + self.margin
 
     def guarded(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         """bool[*B]: a sideways or turning action while the tip is out of bone and the shaft in it
@@ -351,10 +390,10 @@ class SafetyFilter(TensorDictModuleBase):
     def intervenes(self, td: TensorDictBase, mean: torch.Tensor, std: torch.Tensor,
                    action: torch.Tensor) -> torch.Tensor:
         """bool[*B]: where the filter replaces ``action`` given the heads' mean and std float[*B] mm
-        (not ``allows``: m - lmbda * s < margin or anything non-finite, or the side guard's rule);
+        (not ``allows``: m - lmbda * s < margin or anything non-finite, or the true side guard's rule);
         the training loop's would-intervene rate uses it too."""
         intervene = ~allows(mean, std, self.lmbda, self.threshold(td))
-        if self.side_guard:
+        if self.true_side_guard:
             intervene = intervene | self.guarded(td, action)
         return intervene
 

@@ -15,7 +15,7 @@ from tests.envs.anatomy import tilted_pedicle
 
 def test_agent_collector_and_losses_on_the_env():
     cfg = OmegaConf.structured(TrainConfig)
-    cfg.safety.margin_mode = "forward_step"  # the filter reads the root's "tip_region"
+    cfg.safety.margin_mode = "true_region"  # the ablation's filter reads the root's "tip_region"
     env = make_env({"obs_shape": [16, 16, 8], "obs_cell": 6.0, "horizon": 4, "num_envs": 2}, tilted_pedicle(),
                    seed=0, augment=True)
     grid = tuple(env.observation_spec["observation"].shape[-3:])

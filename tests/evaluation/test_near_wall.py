@@ -32,7 +32,7 @@ def _states(l, m, s, region):
 
 def test_rates_by_hand():
     c, k = REGION_CANCELLOUS, REGION_CORTICAL
-    # forward-step rule: stop where m - lambda s < step + 0.5 (cancellous 2.5 mm, cortical 1.5 mm)
+    # true-region rule: stop where m - lambda s < step + 0.5 (cancellous 2.5 mm, cortical 1.5 mm)
     states = _states(
         l=[1.0, 1.5, 0.5, 0.0, 10.0, 10.0, 3.0, 2.0],
         m=[10.0, 2.0, 1.4, 5.0, 10.0, 2.0, 30.0, 2.2],
@@ -42,7 +42,7 @@ def test_rates_by_hand():
     # state 1: edge, 2 < 2.5 stopped;  state 2: edge (0.5 <= 1, cortical), 1.4 < 1.5 stopped
     # state 3: already unsafe, 5 >= 2.5 passes;  states 4, 5: clear (10 > 2 + 0.5 + 2), 5 stopped
     # state 6: neither edge nor clear (3 mm, between 2 and 4.5);  state 7: edge (l = step), stopped
-    filt = SafetyFilter(FilterSettings(lmbda=1.0, margin=0.5, margin_by_region=STEPS))
+    filt = SafetyFilter(FilterSettings(lmbda=1.0, margin=0.5, margin_mode="true_region", forward_steps=STEPS))
     row, = score_filter(states, filt)
     assert row["states"] == 8 and row["edge_states"] == 4
     assert row["edge_missed_pct"] == 25.0 and row["edge_missed_by_5mm_pct"] == 25.0
@@ -65,7 +65,7 @@ def test_rates_by_hand():
     wide, = score_filter(states, SafetyFilter(FilterSettings(lmbda=1.0, margin=9.0)))
     assert wide["clear_states"] == 0 and math.isnan(wide["false_alarm_pct"])
     table = markdown_table([{"checkpoint": "x", **row}, {"checkpoint": "y", **wide}])
-    assert table.splitlines()[2].startswith("| x | forward_step+0.5 | 1 | 8 | 4 | 25.0 | 25.0 | 3.9 |")
+    assert table.splitlines()[2].startswith("| x | true_region+0.5 | 1 | 8 | 4 | 25.0 | 25.0 | 3.9 |")
     assert "| 0 | – |" in table.splitlines()[3]  # no clear states: no rate
 
 

@@ -54,9 +54,11 @@ def test_filter_lambda_and_constant_margin():
     assert SafetyFilter(FilterSettings(lmbda=1.0, margin=4.0))(_heads_td(preds, [0]))["filter_intervened"].item()
 
 
-def test_filter_forward_step_margin_per_region():
-    # forward step per region (air, soft, cortical, cancellous) = 5, 4, 1, 2 mm (method section 4)
-    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin_by_region=[5.0, 4.0, 1.0, 2.0]))
+STEPS = [5.0, 4.0, 1.0, 2.0]  # forward step per region (air, soft, cortical, cancellous), mm (method section 4)
+
+
+def test_filter_true_region_margin_per_region():
+    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin_mode="true_region", forward_steps=STEPS))
     preds = [[4.5] * 5, [4.5] * 5, [1.5] * 5, [1.5] * 5]
     out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
     # 4.5 < 5 (air) act; 4.5 >= 4 (soft) keep; 1.5 >= 1 (cortical) keep; 1.5 < 2 (cancellous) act
@@ -67,15 +69,37 @@ def test_filter_forward_step_margin_per_region():
     assert out["filter_intervened"].tolist() == [True, False, False, True]
     # margin adds a buffer to the region's step: soft 4 + 0.6 = 4.6 > 4.5 act; cortical 1.6 > 1.5
     # act; cancellous 2.6 > 1.5 act; air 5.6 > 4.5 act. A buffer of 0.4: soft 4.4 and cortical 1.4 keep
-    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin=0.6, margin_by_region=[5.0, 4.0, 1.0, 2.0]))
+    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin=0.6, margin_mode="true_region", forward_steps=STEPS))
     out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
     assert out["filter_intervened"].tolist() == [True, True, True, True]
-    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin=0.4, margin_by_region=[5.0, 4.0, 1.0, 2.0]))
+    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin=0.4, margin_mode="true_region", forward_steps=STEPS))
     out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
     assert out["filter_intervened"].tolist() == [True, False, False, True]
 
 
-def test_filter_side_guard_backs_out_of_sideways_steps_with_the_shaft_in_bone():
+def test_filter_max_step_margin_is_the_largest_step_in_every_region():
+    # t = max(5, 4, 1, 2) + 0.5 = 5.5 mm wherever the tip is: the region is not read
+    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin=0.5, margin_mode="max_step", forward_steps=STEPS))
+    assert filt.in_keys == ["action", "safety_mean", "safety_std"] and float(filt.threshold(TensorDict())) == 5.5
+    preds = [[5.4] * 5, [5.5] * 5, [1.5] * 5, [9.0] * 5]  # m = 5.4 < 5.5 act; 5.5 keep; 1.5 act; 9 keep
+    out = filt(_heads_td(preds, actions=[0, 0, 0, 0]))  # no "tip_region" in the tensordict
+    assert out["filter_intervened"].tolist() == [True, False, True, False]
+    assert filt.margin_label == "max_step+0.5" and filt.replace(margin=0.0).margin_label == "max_step"
+    # a NaN step anywhere makes the one margin NaN: every step intervenes (fail closed)
+    nan = SafetyFilter(FilterSettings(lmbda=0.0, margin_mode="max_step", forward_steps=[5.0, float("nan"), 1.0, 2.0]))
+    assert nan(_heads_td([[9.0] * 5], actions=[0]))["filter_intervened"].tolist() == [True]
+
+
+def test_filter_settings_refuse_an_unknown_mode_and_a_step_mode_without_steps():
+    with pytest.raises(ValueError, match=r"safety\.margin_mode='forward_step' is refused: choose one of constant, "
+                                         r"max_step, true_region \(true_region: the ablation"):
+        FilterSettings(margin_mode="forward_step", forward_steps=STEPS)
+    for mode in ("max_step", "true_region"):
+        with pytest.raises(ValueError, match=rf"safety\.margin_mode={mode} needs the forward step of every tip region"):
+            FilterSettings(margin_mode=mode)
+
+
+def test_filter_true_side_guard_backs_out_of_sideways_steps_with_the_shaft_in_bone():
     # every head predicts 20 mm ahead: the distance rule never acts (margin 0)
     preds = [[20.0] * 5] * 8
     actions = [3, 9, 0, 10, 1, 3, 3, 6]    # -y, -gamma, forward, none, backward, -y, -y, +beta
@@ -83,7 +107,7 @@ def test_filter_side_guard_backs_out_of_sideways_steps_with_the_shaft_in_bone():
     pen = [[45.0], [45.0], [45.0], [45.0], [45.0], [45.0], [0.0], [2.0]]
     td = _heads_td(preds, actions, region)
     td["penetration_mm"] = torch.tensor(pen)
-    out = SafetyFilter(FilterSettings(lmbda=1.0, margin=0.0, side_guard=True))(td.clone())
+    out = SafetyFilter(FilterSettings(lmbda=1.0, margin=0.0, true_side_guard=True))(td.clone())
     # guarded: sideways / turning (2-9) with the tip out of bone (air, soft) and pen > 0 mm;
     # forward, none and backward pass; a tip in bone (its side steps do not move) passes; a shaft
     # not in cancellous bone passes
@@ -94,11 +118,12 @@ def test_filter_side_guard_backs_out_of_sideways_steps_with_the_shaft_in_bone():
     # both rules together: the distance rule still acts on its own
     td2 = _heads_td([[0.5] * 5, [20.0] * 5], [0, 2], [3, 1])
     td2["penetration_mm"] = torch.tensor([[10.0], [10.0]])
-    both = SafetyFilter(FilterSettings(lmbda=0.0, margin_by_region=[5.0, 4.0, 1.0, 2.0], side_guard=True))(td2)
+    both = SafetyFilter(FilterSettings(lmbda=0.0, margin_mode="true_region", forward_steps=STEPS,
+                                       true_side_guard=True))(td2)
     assert both["filter_intervened"].tolist() == [True, True]
-    assert SafetyFilter(FilterSettings(side_guard=True)).margin_label == "0 side_guard"
-    guarded = FilterSettings(margin=0.5, margin_by_region=[5.0, 4.0, 1.0, 2.0], side_guard=True)
-    assert SafetyFilter(guarded).margin_label == "forward_step+0.5 side_guard"
+    assert SafetyFilter(FilterSettings(true_side_guard=True)).margin_label == "0 true_side_guard"
+    guarded = FilterSettings(margin=0.5, margin_mode="true_region", forward_steps=STEPS, true_side_guard=True)
+    assert SafetyFilter(guarded).margin_label == "true_region+0.5 true_side_guard"
 
 
 def test_filter_settings_are_one_immutable_value():
@@ -106,21 +131,21 @@ def test_filter_settings_are_one_immutable_value():
     original keeps its settings, and the settings cannot be changed in place."""
     import dataclasses
 
-    settings = FilterSettings(lmbda=1, margin_by_region=[5, 4, 1, 2])
-    assert settings.lmbda == 1.0 and settings.margin_by_region == (5.0, 4.0, 1.0, 2.0)
+    settings = FilterSettings(lmbda=1, margin_mode="true_region", forward_steps=[5, 4, 1, 2])
+    assert settings.lmbda == 1.0 and settings.forward_steps == (5.0, 4.0, 1.0, 2.0)
     with pytest.raises(dataclasses.FrozenInstanceError):
         settings.lmbda = 2.0
     filt = SafetyFilter(settings)
     wide = filt.replace(lmbda=4.0)
-    assert (filt.lmbda, wide.lmbda) == (1.0, 4.0) and wide.margin_label == filt.margin_label == "forward_step"
-    assert torch.equal(wide.margin_by_region, filt.margin_by_region)
+    assert (filt.lmbda, wide.lmbda) == (1.0, 4.0) and wide.margin_label == filt.margin_label == "true_region"
+    assert torch.equal(wide.forward_steps, filt.forward_steps)
     # m = 8, s = sqrt(3.2) = 1.79, soft tissue's margin 4 mm: 8 - 1.79 lambda < 4 from lambda > 2.24
     td = _heads_td([[6.0, 10.0, 6.0, 10.0, 8.0]], actions=[0], region=[1])
     assert not filt(td.clone())["filter_intervened"].item() and wide(td.clone())["filter_intervened"].item()
     agent = make_agent((16, 16, 8), ModelConfig(), SafetyConfig())
-    other = agent.with_filter(lmbda=3.0, side_guard=True)
-    assert (agent.filter.lmbda, agent.filter.side_guard) == (1.0, False)
-    assert (other.filter.lmbda, other.filter.side_guard) == (3.0, True) and other.ensemble is agent.ensemble
+    other = agent.with_filter(lmbda=3.0, true_side_guard=True)
+    assert (agent.filter.lmbda, agent.filter.true_side_guard) == (1.0, False)
+    assert (other.filter.lmbda, other.filter.true_side_guard) == (3.0, True) and other.ensemble is agent.ensemble
 
 
 def test_filter_recomputes_log_prob_of_executed_action():
@@ -297,18 +322,19 @@ def test_filter_settings_refuse_non_finite_or_negative_lambda_and_non_finite_mar
     assert FilterSettings(lmbda=0.0, margin=-3.0).margin == -3.0  # 0 and a negative margin stay allowed
 
 
-def test_a_nan_margin_by_region_entry_intervenes_in_that_region():
-    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin_by_region=[5.0, float("nan"), 1.0, 2.0]))
+def test_a_nan_forward_step_entry_intervenes_in_that_region():
+    steps = [5.0, float("nan"), 1.0, 2.0]
+    filt = SafetyFilter(FilterSettings(lmbda=0.0, margin_mode="true_region", forward_steps=steps))
     preds = [[9.0] * 5] * 4  # 9 mm ahead: every finite region margin lets the step through
     out = filt(_heads_td(preds, actions=[0, 0, 0, 0], region=[0, 1, 2, 3]))
     assert out["filter_intervened"].tolist() == [False, True, False, False]
 
 
-def test_side_guard_fails_closed_on_a_nan_penetration():
+def test_true_side_guard_fails_closed_on_a_nan_penetration():
     preds = [[20.0] * 5] * 3
     td = _heads_td(preds, actions=[2, 2, 2], region=[0, 0, 0])  # a sideways step, tip in air
     td["penetration_mm"] = torch.tensor([[0.0], [float("nan")], [3.0]])
-    out = SafetyFilter(FilterSettings(side_guard=True))(td)
+    out = SafetyFilter(FilterSettings(true_side_guard=True))(td)
     assert out["filter_intervened"].tolist() == [False, True, True]
 
 
