@@ -6,14 +6,20 @@
     print(summary_text(result, run_dir))        # one line per policy, the GS plan first
 
 On the protocol's test humans, ``evaluation.episodes`` episodes per policy (batches of
-``evaluation.num_envs`` drills, the env seeded once with ``seed + EVAL_SEED_OFFSET``, so every
-policy sees the same episodes): the actor alone ("without_filter"), with the filter at
-``safety.lmbda`` ("with_filter") and at each of ``safety.eval_lmbdas``
+``evaluation.num_envs`` drills, so every policy sees the same episodes): the actor alone
+("without_filter"), with the filter at ``safety.lmbda`` ("with_filter") and at each of ``safety.eval_lmbdas``
 ("with_filter_lambda_<l>", ``rollout.lambda_sweep``), and with the other margin rule on the same
-episodes, no retraining (method section 9: "with_filter_forward_step" for a constant-margin
-filter, else "with_filter_margin_0"). Every key, its unit and rounding: docs/evaluation.md,
-"The training run's own evaluation"; the code's list of them is ``RUN_KEYS``, ``MEASURES`` and
-``FILTER_KEYS``. The full evaluation (grades, tables, figures) is ``python -m psp.evaluate``.
+episodes, no retraining (method section 9): "with_filter_true_region", the ablation that reads the
+true tip region (margin 0 for a constant-margin filter, the filter's buffer for a max_step one),
+what the true state adds, or "with_filter_margin_0" for a true_region filter. Every key, its unit
+and rounding: docs/evaluation.md, "The training run's own evaluation"; the code's list of them is
+``RUN_KEYS``, ``MEASURES`` and ``FILTER_KEYS``. The full evaluation (grades, tables, figures) is
+``python -m psp.evaluate``.
+
+The episodes are the validation set's (``episodes.validation``, ``psp.config.episode_sets``: the env
+re-seeded before each batch with the set's chunk seeds; ``evaluation.episodes`` is at most the set's
+size): these numbers guide choices (the checkpoint, when to stop, the lambda), so they come from the
+validation episodes, never the test ones, and ``eval.json`` records ``"episode_set": "validation"``.
 """
 
 from __future__ import annotations
@@ -26,19 +32,19 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 
-from psp.config import Protocol, forward_steps
+from psp.config import Protocol, episode_set, forward_steps
 from psp.core.frames import angle_to_gs
 from psp.evaluation.rollout import Trajectories, lambda_sweep, rollout
 from psp.training.run_folder import atomic_write_json, atomic_write_text
 from psp.training.trainer import build_instances
 
-EVAL_SEED_OFFSET = 12345  # the final evaluation's env seed is cfg.seed + this
 EVAL_FORMAT = 2  # eval.json's "format"; files without the key (raw floats, older keys) are format 1
 EVAL_FILE = "eval.json"
 EARLIER_DIR = "evaluations"  # a resumed run's earlier eval.json files, as eval_<frames>.json
 
 #: the run's keys of eval.json besides its policy entries
-RUN_KEYS: tuple[str, ...] = ("format", "protocol", "train_humans", "eval_humans", "frames", "seed", "deterministic")
+RUN_KEYS: tuple[str, ...] = ("format", "protocol", "train_humans", "eval_humans", "frames", "episode_set", "seed",
+                              "deterministic")
 #: each policy entry's numbers: key -> decimals it is rounded to (None: an int count)
 MEASURES: dict[str, int | None] = {
     "episodes": None, "safe_episodes": None, "safe_rate_pct": 2,
@@ -46,7 +52,7 @@ MEASURES: dict[str, int | None] = {
     "damage_mm": 2, "damage_gs_mm": 2, "angle_deg": 2, "intervention_rate_pct": 2,
 }
 #: the filter's settings in each "with_filter*" entry
-FILTER_KEYS: tuple[str, ...] = ("lmbda", "margin", "side_guard")
+FILTER_KEYS: tuple[str, ...] = ("lmbda", "margin", "true_side_guard")
 
 
 def _rounded(value: float, decimals: int | None) -> float | int | None:
@@ -113,7 +119,8 @@ def evaluate_after_training(cfg: DictConfig, agent, protocol: Protocol, frames: 
 
     ev = cfg.evaluation
     own_env = env is None
-    seed = int(cfg.seed) + EVAL_SEED_OFFSET
+    validation = episode_set(cfg, "validation")  # it guides choices: validation episodes, never test ones
+    seed = validation.seed
     instances = build_instances(cfg.anatomy, protocol.eval_humans) if own_env else list(env.instances)
     if own_env:
         env = make_env(cfg.env, instances, num_envs=int(ev.num_envs), seed=seed, device=cfg.device,
@@ -121,13 +128,13 @@ def evaluate_after_training(cfg: DictConfig, agent, protocol: Protocol, frames: 
     gs = gs_ideals(instances)
     chunk = int(env.batch_size[0])
     episodes = int(ev.episodes)
-    run = {"seed": seed, "deterministic": bool(ev.deterministic), "record_path": False, "seed_chunks": False}
+    run = {"seed": seed, "deterministic": bool(ev.deterministic), "record_path": False}
     whole = -(-episodes // chunk) * chunk  # whole chunks: the intervention rate counts every drill of each
 
     def filtered(traj: Trajectories, lmbda: float, filt) -> dict[str, Any]:
         """The entry of ``filt``'s rule at ``lmbda`` (a sweep keeps the filter's margin and guard)."""
         return {**summarize_run(traj, chunk, gs, True, episodes), "lmbda": float(lmbda),
-                "margin": filt.margin_label, "side_guard": bool(filt.side_guard)}
+                "margin": filt.margin_label, "true_side_guard": bool(filt.true_side_guard)}
 
     result: dict[str, Any] = {
         "format": EVAL_FORMAT,
@@ -135,6 +142,7 @@ def evaluate_after_training(cfg: DictConfig, agent, protocol: Protocol, frames: 
         "train_humans": list(protocol.train_humans),
         "eval_humans": list(protocol.eval_humans),
         "frames": int(frames),
+        "episode_set": validation.name,
         "seed": seed,
         "deterministic": bool(ev.deterministic),
         "without_filter": summarize_run(rollout(env, agent.policy(False), whole, **run), chunk, gs, False, episodes),
@@ -143,10 +151,12 @@ def evaluate_after_training(cfg: DictConfig, agent, protocol: Protocol, frames: 
         key = "with_filter" if lmbda == agent.filter.lmbda else f"with_filter_lambda_{lmbda:g}"
         result[key] = filtered(traj, lmbda, agent.filter)
     # the other margin rule on the same episodes (method section 9: evaluate both; no retraining)
-    if agent.filter.margin_by_region is None:
-        other, key = agent.with_filter(margin=0.0, margin_by_region=forward_steps(cfg)), "with_filter_forward_step"
-    else:
-        other, key = agent.with_filter(margin=0.0, margin_by_region=None), "with_filter_margin_0"
+    if agent.filter.margin_mode == "true_region":
+        other, key = agent.with_filter(margin=0.0, margin_mode="constant"), "with_filter_margin_0"
+    else:  # the ablation: the true region's step instead of the run-time margin
+        buffer = agent.filter.margin if agent.filter.margin_mode == "max_step" else 0.0
+        other = agent.with_filter(margin=buffer, margin_mode="true_region", forward_steps=forward_steps(cfg))
+        key = "with_filter_true_region"
     result[key] = filtered(rollout(env, other.policy(True), whole, **run), other.filter.lmbda, other.filter)
     if own_env:
         env.close()

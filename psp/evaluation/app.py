@@ -6,6 +6,8 @@ Modes (``psp.evaluation.config.EvaluateConfig``): ``gather=DIR``, ``run=DIR`` / 
 anatomy are the run's own; command-line ``env.*`` / ``anatomy.*`` overrides apply on top of them
 (e.g. ``anatomy.levels=[L3]``), ``safety.*`` overrides the filter, and ``pool=[RUN_B, ...]``
 gives the filter the heads of further runs' safety ensembles (``evaluator.pool_ensembles``).
+The episodes: ``episode_set=validation|test`` (the run's config's sets, ``psp.config.episode_sets``), by
+default the validation set, or ``seed=`` for a custom one; a gather evaluates run folders on their test set.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from psp.config.checks import check_device, check_range
+from psp.config.episode_sets import SET_NAMES
 from psp.evaluation import atomic
 from psp.evaluation.config import FILTER_MODES
 
@@ -64,9 +67,26 @@ def _check(cfg: DictConfig) -> str:
             check_range(key, cfg.get(key), low=1, integer=True)
     if cfg.get("grade_tolerance_mm") is not None:
         check_range("grade_tolerance_mm", cfg.grade_tolerance_mm, low=0)
+    _check_episode_set(cfg, modes[0])
     check_process(cfg)
     _check_filter_overrides(cfg)
     return modes[0]
+
+
+def _check_episode_set(cfg: DictConfig, mode: str) -> None:
+    """``episode_set`` a set's name and not given with ``seed`` (the set fixes it); a gather evaluates run folders
+    on their test set only (the table reports test episodes)."""
+    name, seed = cfg.get("episode_set"), cfg.get("seed")
+    if name is not None and name not in SET_NAMES:
+        raise ValueError(f"episode_set={name!r} is not an episode set: use episode_set=validation or "
+                         "episode_set=test (or seed=... for a custom one)")
+    if name is not None and seed is not None:
+        raise ValueError(f"episode_set={name} fixes the seed (the run's episodes.{name}.seed): drop seed={seed}, "
+                         "or drop episode_set for a custom evaluation")
+    if mode == "gather" and (seed is not None or name not in (None, "test")):
+        given = f"seed={seed}" if seed is not None else f"episode_set={name}"
+        raise ValueError(f"gather= reports test episodes only and evaluates run folders on their test set: "
+                         f"drop {given}")
 
 
 def check_process(cfg: DictConfig) -> None:
@@ -113,9 +133,9 @@ def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[st
     if mode == "gather":
         from psp.evaluation.gather import gather
 
-        def _evaluate(run_dir: Path, target: Path) -> None:
-            ev.evaluate_run_folder(run_dir, target, which=cfg.which, episodes=int(cfg.episodes),
-                                   num_envs=cfg.num_envs, seed=int(cfg.seed), deterministic=bool(cfg.deterministic),
+        def _evaluate(run_dir: Path, target: Path) -> None:  # the run's test set (its first episodes= of it)
+            ev.evaluate_run_folder(run_dir, target, which=cfg.which, episodes=cfg.episodes, episode_set="test",
+                                   num_envs=cfg.num_envs, deterministic=bool(cfg.deterministic),
                                    references=list(cfg.references), device=cfg.device,
                                    grade_tolerance_mm=cfg.grade_tolerance_mm)
 
@@ -127,9 +147,9 @@ def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[st
         if anatomy is None:
             raise ValueError("policy=... needs an anatomy config (conf/anatomy/synthetic.yaml is the default)")
         result = ev.evaluate_scripted([str(cfg.policy), *[str(r) for r in cfg.references if r != cfg.policy]],
-                                      _humans(cfg.human) or [], anatomy, cfg.env, episodes=int(cfg.episodes),
-                                      num_envs=cfg.num_envs, seed=int(cfg.seed), device=cfg.device,
-                                      grade_tolerance_mm=cfg.grade_tolerance_mm)
+                                      _humans(cfg.human) or [], anatomy, cfg.env, episodes=cfg.episodes,
+                                      num_envs=cfg.num_envs, seed=cfg.seed, episode_set=cfg.episode_set,
+                                      device=cfg.device, grade_tolerance_mm=cfg.grade_tolerance_mm)
         title = f"Evaluation of the scripted policy {cfg.policy}"
         return ev.write_results(result, out_dir, title=title, figures=bool(cfg.figures),
                                 figure_episodes=int(cfg.figure_episodes), mesh=bool(cfg.mesh))
@@ -142,9 +162,10 @@ def run_from_config(cfg: DictConfig, out_dir: str | Path, overrides: Sequence[st
     if anatomy_over:
         loaded.config = OmegaConf.merge(loaded.config, {"anatomy": anatomy_over})
     env_over = _cli_overrides(overrides, "env")
-    result = ev.evaluate_agent(loaded, _humans(cfg.human), episodes=int(cfg.episodes), num_envs=cfg.num_envs,
-                               seed=int(cfg.seed), deterministic=bool(cfg.deterministic), filter_mode=cfg.filter,
-                               lambdas=[float(x) for x in cfg.lambdas], references=list(cfg.references),
+    result = ev.evaluate_agent(loaded, _humans(cfg.human), episodes=cfg.episodes, num_envs=cfg.num_envs,
+                               seed=cfg.seed, episode_set=cfg.episode_set, deterministic=bool(cfg.deterministic),
+                               filter_mode=cfg.filter, lambdas=[float(x) for x in cfg.lambdas],
+                               references=list(cfg.references),
                                env_overrides=env_over, device=cfg.device, grade_tolerance_mm=cfg.grade_tolerance_mm)
 
     def _safe_distance(folder: Path) -> dict[str, Path]:  # written into the same result set

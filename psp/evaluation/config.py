@@ -29,9 +29,10 @@ class SafetyOverrides:
     """
 
     lmbda: float | None = None
-    margin: float | None = None  # mm (constant mode; forward_step mode: added to the step)
-    margin_mode: str | None = None  # constant | forward_step
-    side_guard: bool | None = None  # also replace sideways / turning steps with the tip out of bone, the shaft in it
+    margin: float | None = None  # mm (constant mode; max_step / true_region: added to the step)
+    margin_mode: str | None = None  # constant | max_step | true_region (ablation: reads the true tip region)
+    # ablation (reads the true state): also replace sideways / turning steps with the tip out of bone, the shaft in it
+    true_side_guard: bool | None = None
 
 
 @dataclass
@@ -43,9 +44,12 @@ class EvaluateConfig:
     which: str = "last"  # last | best: which checkpoint of the run folder
     policy: str | None = None  # gs_follower | random: a scripted policy instead of a checkpoint
     human: Any = None  # human(s) to evaluate on; null = the run's test human(s) (required for policy)
-    episodes: int = 200  # trajectories per policy and human (method section 10)
+    # validation | test: the run's episode set (its config's ``episodes`` section; psp.config.episode_sets);
+    # null = the validation set, or a custom seed with seed=... (every row records which: episode_set)
+    episode_set: str | None = None
+    episodes: int | None = None  # trajectories per policy and human; null = the set's (at most its size)
     num_envs: int | None = None  # drills per batch; null = all episodes in one batch
-    seed: int = 1000  # evaluation seed: start poses, instances, noise (shared by all policies)
+    seed: int | None = None  # a custom evaluation seed (not with episode_set); null = the set's
     deterministic: bool = True  # argmax actions (else sampled)
     filter: str = "both"  # both | without | with (learned policies)
     lambdas: list[float] = field(default_factory=list)  # extra lambdas: the trade-off, no retraining

@@ -9,7 +9,9 @@ For each human: one batched env over that human's instances (L1..L5, both sides,
 random start pose per episode (the env's reset), the same seed for every policy of the call
 (``psp.evaluation.rollout``), so "without filter", "with filter", every lambda and the scripted
 references are compared on the same episodes. A learned policy is evaluated in
-deterministic (argmax) mode by default, without and with the filter.
+deterministic (argmax) mode by default, without and with the filter. The episodes are one of the
+checkpoint config's episode sets (``psp.config.episode_sets``: ``episode_set="test"``; by default the
+validation set) or a custom seed, and every row records which (its ``episode_set`` column).
 
 Bad input: a folder that is not a run folder, a missing or corrupt checkpoint, a checkpoint
 whose observation grid or modules do not fit the env / model it asks for (``CheckpointError``
@@ -33,6 +35,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from psp.config import forward_steps, resolve_protocol, typed
+from psp.config.episode_sets import EpisodeSet
+from psp.config.episode_sets import resolve as resolve_episodes
 from psp.evaluation import atomic
 from psp.evaluation.metrics import DrillGrader
 from psp.evaluation.rollout import Trajectories, lambda_sweep, rollout
@@ -159,7 +163,9 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
 
     Args:
         checkpoint: a .pt written by ``psp.train`` (``psp.training.checkpoints.save_checkpoint``).
-        safety: filter overrides {lmbda, margin, margin_mode, side_guard} (None values keep the checkpoint's).
+        safety: filter overrides {lmbda, margin, margin_mode, true_side_guard} (None values keep the
+            checkpoint's). A checkpoint under the filter's earlier key names loads through ``typed``
+            (``psp.config.renamed``: margin_mode forward_step is true_region, side_guard true_side_guard).
         device: torch device of the networks.
     """
     from psp.models import make_agent
@@ -325,9 +331,15 @@ def check_env_grids(loaded: LoadedAgent, env) -> None:
 
 
 def _labels(source: str, protocol: str, policy: str, role: str, filt: bool, lmbda: float, margin: str,
-            seed: int) -> dict:
+            episodes: EpisodeSet) -> dict:
     return {"source": source, "protocol": protocol, "policy": policy, "role": role, "filter": int(filt),
-            "lmbda": lmbda, "margin": margin, "seed": int(seed)}
+            "lmbda": lmbda, "margin": margin, "seed": int(episodes.seed), "episode_set": episodes.name}
+
+
+def _set_text(chosen: EpisodeSet) -> str:
+    """The results.md words for the episodes of an evaluation: "the test set (seed 200000000)"."""
+    what = "a custom seed, no episode set" if chosen.name == "custom" else f"the {chosen.name} set"
+    return f"episodes of {what} (episode_set {chosen.name}, seed {chosen.seed})"
 
 
 def _record(traj: Trajectories, instances, grader, labels: dict, result: EvaluationResult, ideal: Mapping) -> None:
@@ -352,8 +364,9 @@ def _run_variant(env, instances, grader, policy, labels: dict, episodes: int, se
     _record(traj, instances, grader, labels, result, ideal)
 
 
-def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, episodes: int = 200,
-                   num_envs: int | None = None, seed: int = 1000, deterministic: bool = True,
+def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, episodes: int | None = None,
+                   num_envs: int | None = None, seed: int | None = None, episode_set: str | None = None,
+                   deterministic: bool = True,
                    filter_mode: str = "both", lambdas: Sequence[float] = (), references: Sequence[str] = (),
                    env_overrides: Mapping[str, Any] | None = None, device: str | torch.device = "cpu",
                    grade_tolerance_mm: float | None = None) -> EvaluationResult:
@@ -361,6 +374,10 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
 
     Args:
         humans: test humans; None = the checkpoint's protocol's test humans.
+        episodes, seed, episode_set: the episodes (``psp.config.episode_sets.resolve`` with the checkpoint's
+            config): ``episode_set`` "validation" | "test" runs that set (its first ``episodes``), else
+            ``seed`` and ``episodes`` (default: the validation set's); every row records the set
+            ("custom" for a seed that is no set's).
         filter_mode: "both" (without and with the filter), "without" or "with".
         lambdas: further filter lambdas (role "sweep"), same episodes, no retraining.
         references: scripted policies ("gs_follower", "random") run on the same episodes.
@@ -371,8 +388,10 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
     if filter_mode not in ("both", "without", "with"):
         raise ValueError(f"filter must be both, without or with, got {filter_mode!r}")
     humans = list(humans) if humans else list(loaded.protocol.eval_humans)
-    result = EvaluationResult(notes=check_leakage(loaded, humans))
     cfg = loaded.config
+    chosen = resolve_episodes(cfg, episode_set, seed, episodes)
+    episodes, seed = chosen.episodes, chosen.seed
+    result = EvaluationResult(notes=check_leakage(loaded, humans))
     env_cfg = OmegaConf.to_container(cfg.env, resolve=True) if cfg.env is not None else {}
     env_cfg.update(dict(env_overrides or {}))
     agent = loaded.agent
@@ -388,23 +407,24 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
         ideal = ideal_by_human(instances)
         if filter_mode in ("both", "without"):
             _run_variant(env, instances, grader, agent.policy(False),
-                         _labels(loaded.source, proto, AGENT_POLICY, "without_filter", False, math.nan, "", seed),
+                         _labels(loaded.source, proto, AGENT_POLICY, "without_filter", False, math.nan, "", chosen),
                          episodes, seed, deterministic, result, ideal)
         if filter_mode in ("both", "with"):
             sweep = lambda_sweep(env, agent, lambdas, episodes, seed=seed, deterministic=deterministic)
             for k, (lm, traj) in enumerate(sweep):
                 role = "with_filter" if k == 0 else "sweep"
                 _record(traj, instances, grader, _labels(loaded.source, proto, AGENT_POLICY, role, True, lm, margin,
-                                                         seed), result, ideal)
+                                                         chosen), result, ideal)
         for name in references:
             _run_variant(env, instances, grader, make_policy(name, env, seed=seed),
-                         _labels(loaded.source, SCRIPTED_PROTOCOL, name, "reference", False, math.nan, "", seed),
+                         _labels(loaded.source, SCRIPTED_PROTOCOL, name, "reference", False, math.nan, "", chosen),
                          episodes, seed, deterministic, result, ideal)
         env.close()
     result.notes.insert(0, f"checkpoint: {loaded.checkpoint} ({loaded.protocol.name}, trained on "
                            f"{list(loaded.protocol.train_humans)}, {loaded.frames} frames); {episodes} episodes "
-                           f"per policy and human, seed {seed}, {'deterministic' if deterministic else 'sampled'} "
-                           f"actions; filter lambda {default_lmbda:g}, margin {margin}")
+                           f"per policy and human, {_set_text(chosen)}, "
+                           f"{'deterministic' if deterministic else 'sampled'} actions; filter lambda "
+                           f"{default_lmbda:g}, margin {margin}")
     if loaded.pooled:
         result.notes.insert(1, "filter: the heads of " + ", ".join(
             f"{a.checkpoint} ({a.agent.ensemble.num_heads}, reading {k})" for a, k, _ in loaded.safety_grids())
@@ -413,14 +433,15 @@ def evaluate_agent(loaded: LoadedAgent, humans: Sequence[str] | None = None, *, 
 
 
 def evaluate_scripted(policies: Sequence[str], humans: Sequence[str], anatomy: Any, env_cfg: Any, *,
-                      episodes: int = 200, num_envs: int | None = None, seed: int = 1000,
-                      device: str | torch.device = "cpu", grade_tolerance_mm: float | None = None,
-                      source: str = "") -> EvaluationResult:
+                      episodes: int | None = None, num_envs: int | None = None, seed: int | None = None,
+                      episode_set: str | None = None, device: str | torch.device = "cpu",
+                      grade_tolerance_mm: float | None = None, source: str = "") -> EvaluationResult:
     """Evaluate scripted policies (``psp.policies``: gs_follower, random) as reference rows.
 
     The env runs without the observation grid (neither policy reads it; the random draws of a
     reset do not depend on it, so the episodes are those of a learned policy's evaluation with
-    the same seed and env settings).
+    the same seed and env settings). ``episodes``, ``seed``, ``episode_set``: as ``evaluate_agent``'s, with
+    the default episode sets (a scripted policy has no training config).
     """
     from psp.policies import POLICIES, make_policy
 
@@ -429,6 +450,8 @@ def evaluate_scripted(policies: Sequence[str], humans: Sequence[str], anatomy: A
         raise ValueError(f"unknown scripted policy {bad}; choose among {list(POLICIES)}")
     if not humans:
         raise ValueError("a scripted policy needs the human(s) to evaluate on: human=Duke (or human=[Duke,Ella])")
+    chosen = resolve_episodes(None, episode_set, seed, episodes)
+    episodes, seed = chosen.episodes, chosen.seed
     result = EvaluationResult()
     for human in humans:
         instances = build_human_instances(anatomy, human)
@@ -437,10 +460,11 @@ def evaluate_scripted(policies: Sequence[str], humans: Sequence[str], anatomy: A
         ideal = ideal_by_human(instances)
         for name in policies:
             _run_variant(env, instances, grader, make_policy(name, env, seed=seed),
-                         _labels(source or name, SCRIPTED_PROTOCOL, name, "reference", False, math.nan, "", seed),
+                         _labels(source or name, SCRIPTED_PROTOCOL, name, "reference", False, math.nan, "", chosen),
                          episodes, seed, True, result, ideal)
         env.close()
-    result.notes.append(f"scripted policies {list(policies)} on {list(humans)}: {episodes} episodes each, seed {seed}")
+    result.notes.append(f"scripted policies {list(policies)} on {list(humans)}: {episodes} episodes each, "
+                        f"{_set_text(chosen)}")
     return result
 
 
@@ -510,8 +534,10 @@ def _write_results(result: EvaluationResult, out: Path, title: str, figures: boo
 
 
 def evaluate_run_folder(run_dir: str | Path, out_dir: str | Path, which: str = "last", **kwargs) -> EvaluationResult:
-    """``evaluate_agent`` on a run folder's checkpoint with the method section 10 defaults (``kwargs``
-    override ``evaluate_agent``'s keywords) and ``write_results`` into ``out_dir``."""
+    """``evaluate_agent`` on a run folder's checkpoint with the method section 10 defaults, on its config's test
+    set unless ``kwargs`` (``evaluate_agent``'s keywords) say otherwise, and ``write_results`` into ``out_dir``."""
+    if kwargs.get("episode_set") is None and kwargs.get("seed") is None:
+        kwargs["episode_set"] = "test"
     device = kwargs.pop("device", "cpu")
     loaded = load_agent(find_checkpoint(run_dir, which), device=device)
     result = evaluate_agent(loaded, device=device, **kwargs)

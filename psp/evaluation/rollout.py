@@ -6,11 +6,13 @@
 An episode is exactly ``horizon`` steps (the env truncates, nothing terminates), so a batch of B
 drills is one loop over the horizon: no Python loop over environments. More episodes than the
 env's batch run as consecutive batches ("chunks"); chunk k re-seeds the env with the k-th seed
-spawned from ``seed`` (numpy SeedSequence), so the set of start poses, instances, surface noise
+spawned from ``seed`` (numpy SeedSequence; ``psp.config.episode_sets.chunk_seeds``, which keeps
+every chunk seed off the training seeds), so the set of start poses, instances, surface noise
 and motion noise depends only on (seed, episodes, batch size) and not on the policy: the
 policies of one evaluation (without / with the filter, every lambda, scripted references) see the
 same episodes. The simulator draws the same number of random values every step whatever the
-actions, so even the motion noise of step t is shared.
+actions, so even the motion noise of step t is shared. Which seeds belong to the validation and
+test episodes, and why they never meet each other or training: ``psp.config.episode_sets``.
 """
 
 from __future__ import annotations
@@ -19,10 +21,11 @@ import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 
-import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from psp.config.episode_sets import chunk_seeds
 
 INTERVENED_KEY = "filter_intervened"
 
@@ -71,12 +74,6 @@ class Trajectories:
         return Trajectories(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
-def chunk_seeds(seed: int, chunks: int) -> list[int]:
-    """``chunks`` independent 63-bit seeds derived from ``seed`` (numpy SeedSequence.spawn)."""
-    spawned = np.random.SeedSequence(int(seed)).spawn(chunks)
-    return [int(s.generate_state(1, np.uint64)[0] >> np.uint64(1)) for s in spawned]
-
-
 @torch.no_grad()
 def rollout(env, policy: TensorDictModuleBase, episodes: int, seed: int = 0, deterministic: bool = True,
             record_path: bool = True, seed_chunks: bool = True) -> Trajectories:
@@ -90,8 +87,8 @@ def rollout(env, policy: TensorDictModuleBase, episodes: int, seed: int = 0, det
         deterministic: actions in ``ExplorationType.DETERMINISTIC`` (argmax) mode, else sampled.
         record_path: keep every tip position (float[N, T + 1, 3]); else only start and end.
         seed_chunks: re-seed the env before each chunk (see the module docstring); False seeds it
-            once with ``seed`` and lets the chunks follow each other in its random stream (the
-            episodes of the evaluation that ends a training run, ``after_training``).
+            once with ``seed`` and lets the chunks follow each other in its random stream (episodes
+            outside the validation and test sets: ``seed`` itself seeds the env).
     Returns:
         ``Trajectories`` of N episodes, in chunk order.
     """

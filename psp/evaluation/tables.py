@@ -6,7 +6,8 @@ Three kinds of rows, all plain dicts (CSV friendly, no pandas):
 - summary rows (``SUMMARY_COLUMNS``): one per (source, policy, human, filter, lambda), written to
   ``results.csv``; ``role`` says how the tables use a row: "without_filter" and "with_filter"
   (a learned policy at its configured lambda), "sweep" (other lambdas of the same checkpoint),
-  "reference" (scripted policies, no filter).
+  "reference" (scripted policies, no filter); ``episode_set`` names the episodes it is of
+  ("validation", "test" or "custom", ``psp.config.episode_sets``; ``row_episode_set``).
 - the markdown tables: ``table2_markdown`` (paper Table 2: safe rate, penetration, damage without /
   with the filter and the GS "ideal"), ``details_markdown`` (angle and entry point to the GS,
   breach grades, filter interventions, episode cost) and ``tradeoff_markdown`` (one row per lambda).
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from psp.config.episode_sets import CUSTOM
 from psp.core.frames import angle_to_gs
 from psp.core.instance import Instance
 from psp.evaluation.metrics import GRADES, NOT_PLACED, DrillGrader
@@ -32,7 +34,7 @@ from psp.evaluation.rollout import Trajectories
 
 #: labels that identify which evaluation a row belongs to
 LABEL_COLUMNS: tuple[str, ...] = ("source", "protocol", "policy", "role", "human", "filter", "lmbda", "margin",
-                                  "seed")
+                                  "seed", "episode_set")
 EPISODE_COLUMNS: tuple[str, ...] = (
     *LABEL_COLUMNS, "episode", "level", "side", "safe", "penetration_mm", "penetration_gs_pct", "damage_mm",
     "ideal_penetration_mm", "ideal_damage_mm", "angle_rad", "entry_distance_mm", "breach_mm", "grade",
@@ -44,8 +46,13 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "placed_pct", *(f"grade_{g}_pct" for g in GRADES), "breach_mm", "intervention_rate_pct", "episode_cost",
 )
 ROLES: tuple[str, ...] = ("without_filter", "with_filter", "sweep", "reference")
-_TEXT = {"source", "protocol", "policy", "role", "human", "margin", "level", "side", "grade"}
+_TEXT = {"source", "protocol", "policy", "role", "human", "margin", "level", "side", "grade", "episode_set"}
 _INT = {"filter", "seed", "episode", "safe", "episodes", "interventions", "steps"}
+
+
+def row_episode_set(row: Mapping) -> str:
+    """The episode set a results row is of; "custom" for a row from before the column (not a test row)."""
+    return str(row.get("episode_set") or CUSTOM)
 
 
 def ideal_by_human(instances: Iterable[Instance]) -> dict[str, tuple[float, float]]:

@@ -26,7 +26,7 @@ from psp.evaluation.rollout import Trajectories
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "evaluation.md"
 #: the policy entries' names as docs/evaluation.md lists them (the lambda sweep's as its pattern)
-ENTRIES = ("without_filter", "with_filter", "with_filter_lambda_<l>", "with_filter_forward_step",
+ENTRIES = ("without_filter", "with_filter", "with_filter_lambda_<l>", "with_filter_true_region",
            "with_filter_margin_0")
 
 
@@ -105,10 +105,11 @@ def _result(frames: int = 2_000_000) -> dict:
           "penetration_mm": 52.1, "penetration_gs_pct": 97.62, "safe_penetration_mm": 48.0, "damage_mm": 55.12,
           "angle_deg": 3.21}
     wf = {**wo, "safe_episodes": 192, "safe_rate_pct": 96.0, "intervention_rate_pct": 0.35,
-          "lmbda": 1.0, "margin": "0", "side_guard": False}
+          "lmbda": 1.0, "margin": "0", "true_side_guard": False}
     sweep = {**wf, "safe_rate_pct": 99.5, "lmbda": 4.0}
     return {"format": EVAL_FORMAT, "protocol": "individual", "train_humans": ["Duke"], "eval_humans": ["Duke"],
-            "frames": frames, "seed": 12345, "deterministic": True, "without_filter": wo, "with_filter": wf,
+            "frames": frames, "episode_set": "validation", "seed": 100_000_000, "deterministic": True,
+            "without_filter": wo, "with_filter": wf,
             "with_filter_lambda_4": sweep}
 
 
@@ -117,7 +118,7 @@ def test_scalars_are_the_measures_that_are_defined():
     assert s["with_filter/safe_rate_pct"] == 96.0 and s["with_filter_lambda_4/safe_rate_pct"] == 99.5
     assert s["without_filter/episodes"] == 200
     assert "without_filter/intervention_rate_pct" not in s  # null: no filter
-    assert not any(k.endswith(("/lmbda", "/margin", "/side_guard")) for k in s)
+    assert not any(k.endswith(("/lmbda", "/margin", "/true_side_guard")) for k in s)
     assert len(s) == 3 * len(MEASURES) - 1
 
 
@@ -176,13 +177,15 @@ def test_a_real_evaluation_has_the_documented_keys():
     finally:
         torch.set_num_threads(threads)
     assert sorted(result) == sorted([*RUN_KEYS, "without_filter", "with_filter", "with_filter_lambda_2",
-                                     "with_filter_forward_step"])
-    assert result["frames"] == 1234 and result["seed"] == int(cfg.seed) + 12345
+                                     "with_filter_true_region"])
+    assert result["frames"] == 1234
+    # the run's own evaluation guides choices: it runs on the validation episodes, and says so
+    assert result["episode_set"] == "validation" and result["seed"] == cfg.episodes.validation.seed
     assert sorted(result["without_filter"]) == sorted(MEASURES)
-    for key in ("with_filter", "with_filter_lambda_2", "with_filter_forward_step"):
+    for key in ("with_filter", "with_filter_lambda_2", "with_filter_true_region"):
         assert sorted(result[key]) == sorted([*MEASURES, *FILTER_KEYS]), key
     assert result["with_filter_lambda_2"]["lmbda"] == 2.0
-    assert result["with_filter_forward_step"]["margin"] == "forward_step"
+    assert result["with_filter_true_region"]["margin"] == "true_region"
     e = result["with_filter"]
     assert e["episodes"] == 6 and e["safe_rate_pct"] == pytest.approx(100.0 * e["safe_episodes"] / 6, abs=0.005)
     assert all(v is None or v == round(v, 2) for k, v in e.items() if k in MEASURES)

@@ -12,7 +12,8 @@ from tests.evaluation.helpers import make_run
 def _row(**kw):
     r = {k: math.nan for k in SUMMARY_COLUMNS}
     r.update(source="individual__Duke__0__x", protocol="individual", policy="agent", role="without_filter",
-             human="Duke", filter=0, lmbda=math.nan, margin="", seed=1000, episodes=10, safe_rate_pct=90.0,
+             human="Duke", filter=0, lmbda=math.nan, margin="", seed=200_000_000, episode_set="test", episodes=10,
+             safe_rate_pct=90.0,
              penetration_mm=40.0, ideal_penetration_mm=53.0, damage_mm=30.0, ideal_damage_mm=40.0)
     r.update(kw)
     return r

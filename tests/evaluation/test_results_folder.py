@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from psp.evaluation import atomic
-from psp.evaluation.gather import find_results, newest_evaluation
+from psp.evaluation.gather import find_results, newest_test_evaluation
 from psp.training.run_folder import FolderBusy
 
 
@@ -68,7 +68,7 @@ def test_an_interrupted_evaluation_leaves_no_partial_results(tmp_path):
         write_results(result, out, figures=False, extra=boom)
     assert [p.name for p in out.iterdir()] == ["evaluate.log"]
     assert [p.name for p in out.parent.iterdir()] == ["x"]
-    assert newest_evaluation(tmp_path / "run") is None and find_results(tmp_path) == []
+    assert newest_test_evaluation(tmp_path / "run") is None and find_results(tmp_path) == []
     paths = write_results(result, out, figures=False)  # a complete evaluation then lands there
     assert paths["results"] == out / "results.csv" and paths["results"].is_file()
     with pytest.raises(FolderBusy):
@@ -79,7 +79,7 @@ def test_gather_skips_a_killed_evaluations_staging_folder(tmp_path):
     stage = tmp_path / "run" / "evaluation" / f".x{atomic.STAGING_MARK}0000"
     stage.mkdir(parents=True)
     (stage / "results.csv").write_text("partial\n")
-    assert find_results(tmp_path) == [] and newest_evaluation(tmp_path / "run") is None
+    assert find_results(tmp_path) == [] and newest_test_evaluation(tmp_path / "run") is None
 
 
 def _tiny_result():
