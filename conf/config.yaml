@@ -32,6 +32,28 @@ evaluation:
   num_envs: 50
   deterministic: true
 
+# Evaluation episode sets, fixed before any run and disjoint from each other and from the training seeds
+# (psp/config/episode_sets.py, checked at start; docs/evaluation.md, "Episode sets"). A set that guided a
+# choice is validation from then on; the test set is evaluated once per final artefact.
+episodes:
+  validation: {seed: 100000000, episodes: 400}  # every choice (lambda, margin, checkpoint, stop) and eval.json
+  test: {seed: 200000000, episodes: 200, safe_rate_episodes: 1000}  # reported: 200 episodes + 1,000 for the safe rate
+
+# the stages this run folder holds (docs/training.md, "The pipeline"): policy | safety | select | test;
+# +experiment=individual / crossval run all four. stage=<one of them> runs only that one.
+stage: all
+pipeline:
+  stages: [policy]
+  import_check_episodes: 20  # the import gate before training on anatomy=nifti / mesh (0 = off)
+  safety:
+    total_frames: 0
+    stop_frames: null
+    seed_offset: 1
+    overrides: null
+  select:
+    lmbdas: [0.0, 1.0, 2.0, 4.0, 6.0, 8.0, 12.0]
+    safe_rate_pct: 100.0
+
 hydra:
   run:
     # protocol__human__seed__timestamp-<4 random hex>; resume=<folder> continues in that folder.

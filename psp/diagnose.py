@@ -4,6 +4,8 @@
     python -m psp.diagnose unsafe RUN [--episodes 200] [--seed 12345] [--lmbda 12] ...
     python -m psp.diagnose mirror-twin RUN [--seed 2000] [--draws 64] [--states-from RUN2] ...
     python -m psp.diagnose seeds FOLDER [--pedicles]
+    python -m psp.diagnose margin-oracle RUN|CONFIG.yaml [--episodes 200] [--sigmas 0 1 2] [--lmbdas 1 2] ...
+    python -m psp.diagnose import-check anatomy=nifti anatomy.path=SEG [KEY=VALUE ...] [--episodes 20] [--json]
 
 RUN is a run folder of ``python -m psp.train`` (its checkpoints/last.pt, or ``--which best``) or
 a checkpoint file. ``near-wall``: the filter's misses and false alarms on states drawn around the
@@ -11,9 +13,14 @@ GS lines, the same for every checkpoint (``psp.evaluation.near_wall``). ``unsafe
 episode's first unsafe step (``psp.evaluation.unsafe``; the episodes of ``python -m psp.evaluate
 seed=S episodes=N``). ``mirror-twin``: those states and their mirror twins with fresh surface
 noise (``psp.evaluation.mirror_twin``). ``seeds``: the evaluations under a folder (a multirun over
-``seed``) pooled over their seeds (``psp.evaluation.seeds``). Filter options left out keep the
-checkpoint's. Results print as markdown; bad input exits with a one-line error and status 2 (``PSP_DEBUG=1``
-shows its traceback; psp.training.cli).
+``seed``) pooled over their seeds (``psp.evaluation.seeds``). ``import-check``: the gate before training on imported
+anatomy, the GS follower on every pedicle (``psp.evaluation.import_check``; exit status 2 when a
+pedicle fails). ``margin-oracle``: the filter's margin rules on an oracle ensemble of known error,
+driven by a reckless driller, for the env and anatomy of a run or of a training config.yaml
+(``psp.evaluation.oracle_margin``). Filter options left out keep the checkpoint's (the run-time
+filter reads no true state; ``--margin-mode true_region`` and ``--true-side-guard`` are the
+ablations that do). Results print as markdown; bad input exits with a one-line error and status 2
+(``PSP_DEBUG=1`` shows its traceback; psp.training.cli).
 """
 
 from __future__ import annotations
@@ -24,9 +31,8 @@ from pathlib import Path
 
 import torch
 
+from psp.models.safety import MARGIN_MODES
 from psp.training.cli import run_command
-
-FILTER_MODES = ("constant", "forward_step")
 
 
 def _checkpoint(run: str, which: str) -> Path:
@@ -45,7 +51,7 @@ def _load(run: str, args: argparse.Namespace):
     from psp.evaluation import load_agent
 
     safety = {"lmbda": getattr(args, "lmbda", None), "margin_mode": args.margin_mode, "margin": args.margin,
-              "side_guard": True if getattr(args, "side_guard", False) else None}
+              "true_side_guard": True if getattr(args, "true_side_guard", False) else None}
     return load_agent(_checkpoint(run, args.which), safety=safety)
 
 
@@ -119,14 +125,41 @@ def seeds(args: argparse.Namespace) -> str:
     return text
 
 
-def _filter_options(p: argparse.ArgumentParser, lmbda: bool = True, margin_mode: str | None = None,
-                    margin: float | None = None) -> None:
+def import_check(args: argparse.Namespace) -> str:
+    from psp.evaluation.import_check import ImportCheckError, check_overrides
+
+    report = check_overrides(args.overrides, episodes=args.episodes, threshold_pct=args.threshold,
+                             min_safe_pct=args.min_safe, seed=args.seed)
+    print(report.to_json() if args.json else report.markdown())
+    if not report.passed:
+        raise ImportCheckError(report.summary_line())
+    return "import check passed"
+
+
+def margin_oracle(args: argparse.Namespace) -> str:
+    from omegaconf import OmegaConf
+
+    from psp.config import typed
+    from psp.evaluation.oracle_margin import markdown_table, score_rules
+
+    p = Path(args.source)
+    cfg = typed(OmegaConf.load(p)) if p.suffix in (".yaml", ".yml") and p.is_file() else _load(p, args).config
+    human = args.human or (cfg.human if cfg.get("human") else list(cfg.anatomy.humans)[0])
+    rules = [("constant", 0.0), ("constant", args.margin), ("max_step", args.margin), ("true_region", args.margin)]
+    rows = score_rules(cfg, human, args.episodes, args.seed, args.sigmas, args.lmbdas, list(dict.fromkeys(rules)))
+    return (f"{human}, {args.episodes} episodes, seed {args.seed}: a reckless driller (the GS follower without its "
+            f"own stopping rules) stopped only by the filter on an oracle ensemble m = l_safe + N(0, sigma^2), "
+            f"s = sigma\n\n{markdown_table(rows)}")
+
+
+def _filter_options(p: argparse.ArgumentParser, lmbda: bool = True) -> None:
     p.add_argument("--which", default="last", choices=("last", "best"), help="checkpoint of a run folder")
     p.add_argument("--human", default=None, help="default: the (first) checkpoint's first test human")
     if lmbda:
         p.add_argument("--lmbda", type=float, default=None, help="filter lambda (default: the checkpoint's)")
-    p.add_argument("--margin-mode", default=margin_mode, choices=FILTER_MODES, help="default: the checkpoint's")
-    p.add_argument("--margin", type=float, default=margin, help="mm (forward_step: the buffer on the step)")
+    p.add_argument("--margin-mode", default=None, choices=MARGIN_MODES,
+                   help="default: the checkpoint's (true_region: the ablation that reads the true tip region)")
+    p.add_argument("--margin", type=float, default=None, help="mm (max_step, true_region: the buffer on the step)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -148,7 +181,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--side-guard", action="store_true", help="the filter's side guard (SafetyFilter)")
+    p.add_argument("--true-side-guard", action="store_true",
+                   help="the side guard ablation, which reads the true state (SafetyFilter)")
     _filter_options(p)
     p.set_defaults(func=unsafe)
     p = sub.add_parser("mirror-twin", help="failing states and their mirror twins over fresh noise draws")
@@ -158,12 +192,30 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--draws", type=int, default=64, help="surface-noise draws per state")
     p.add_argument("--states-from", default=None, metavar="RUN2",
                    help="take the unsafe states from RUN2's episodes (its own filter) instead of RUN's")
-    _filter_options(p, margin_mode="forward_step", margin=0.5)
+    _filter_options(p)
     p.set_defaults(func=mirror_twin)
     p = sub.add_parser("seeds", help="evaluations under a folder pooled over their seeds")
     p.add_argument("folder")
     p.add_argument("--pedicles", action="store_true", help="also per pedicle, from the episodes.csv files")
     p.set_defaults(func=seeds)
+    p = sub.add_parser("import-check", help="the GS follower on every pedicle of an imported anatomy (the gate)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides: anatomy=nifti ...")
+    p.add_argument("--episodes", type=int, default=20, help="per pedicle")
+    p.add_argument("--threshold", type=float, default=95.0, help="least mean penetration, %% of the GS")
+    p.add_argument("--min-safe", type=float, default=95.0, help="least %% of safe episodes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="the report as JSON")
+    p.set_defaults(func=import_check)
+    p = sub.add_parser("margin-oracle", help="the margin rules on an oracle ensemble of known error")
+    p.add_argument("source", metavar="RUN", help="a run folder, a checkpoint or a training config.yaml")
+    p.add_argument("--which", default="last", choices=("last", "best"), help="checkpoint of a run folder")
+    p.add_argument("--human", default=None, help="default: the config's human (else its first)")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=4242)
+    p.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 1.0, 2.0], help="the oracle's error, mm")
+    p.add_argument("--lmbdas", type=float, nargs="+", default=[1.0, 2.0], help="for each sigma > 0")
+    p.add_argument("--margin", type=float, default=0.5, help="mm: the buffer of max_step and true_region")
+    p.set_defaults(func=margin_oracle, margin_mode=None)
     return ap
 
 

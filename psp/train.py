@@ -1,14 +1,16 @@
-"""Train the safe agent (method sections 9 and 11): PPO actor-critic + safety ensemble.
+"""Train the safe agent (method sections 9 and 11) and run the fold's recipe: policy, safety, select, test.
 
-    python -m psp.train +experiment=individual human=Duke
+    python -m psp.train +experiment=individual human=Duke      # the whole recipe (docs/pipeline.md)
     python -m psp.train +experiment=crossval holdout=Fats
-    python -m psp.train +experiment=smoke                      # a minute on CPU
-    python -m psp.train resume=runs/individual__Duke__0__20250101-120000 algo.total_frames=4000000
+    python -m psp.train +experiment=quickstart                 # a first run: the policy stage, ~12 minutes
+    python -m psp.train +experiment=smoke                      # every stage on a toy budget, under a minute
+    python -m psp.train resume=runs/<run folder>               # continue with the first unfinished stage
+    python -m psp.train resume=runs/<run folder> stage=select  # run one stage
 
-Wiring only: the config (conf/, schemas in psp.config) fixes the run (psp.training.resume), the
-trainer trains (psp.training.trainer), and the evaluation package evaluates the result without
-and with the filter (psp.evaluation.after_training -> eval.json in the run folder). A user error is one line
-on stderr and exit status 2, and a failed start leaves no folder (psp.training.cli, docs/training.md).
+Wiring only: the config (conf/, schemas in psp.config) fixes the run (psp.training.resume), and
+psp.pipeline runs its stages (the trainer of psp.training, the evaluations of psp.evaluation). A user error
+is one line on stderr and exit status 2, and a failed start leaves no folder (psp.training.cli,
+docs/training.md); Ctrl-C or SIGTERM checkpoints and exits with 130 / 143.
 """
 
 from __future__ import annotations
@@ -21,29 +23,15 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import psp.config  # noqa: F401  (registers train_schema and the run folder's resolvers)
-from psp.evaluation.after_training import eval_scalars, evaluate_after_training, summary_text, write_eval
+from psp.pipeline import run_pipeline, summary
 from psp.training.cli import run_command
-from psp.training.metrics import Metrics
 from psp.training.resume import discard_failed_start, prepare_run, release_run
-from psp.training.trainer import start_trainer
 
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
-    """Train (or resume, when ``cfg.resume`` is set) in ``run_dir``, then evaluate and write
-    eval.json; returns the evaluation. ``cfg`` is a typed TrainConfig (``prepare_run``)."""
-    run_dir = Path(run_dir)
-    trainer = start_trainer(cfg, run_dir)
-    metrics = Metrics(run_dir, cfg, run_dir.name)
-    trainer.run(metrics)
-    if trainer.interrupted is not None:  # Ctrl-C / SIGTERM: checkpointed, no evaluation
-        metrics.close()
-        trainer.check_interrupted()
-    result = evaluate_after_training(cfg, trainer.agent, trainer.protocol, trainer.frames)
-    write_eval(run_dir, result)  # an earlier evaluation (before a resume) is kept in evaluations/
-    metrics.log({f"eval/{k}": v for k, v in eval_scalars(result).items()}, step=trainer.frames)
-    metrics.close()
-    trainer.draw_curves()  # metrics.csv and learning_curves.png with the evaluation's rows
-    return result
+    """Run the stages of ``cfg`` (``pipeline.stages``, or the one ``stage`` names) in ``run_dir``; returns
+    {stage: its result} (psp.pipeline.stages). ``cfg`` is a typed TrainConfig (``prepare_run``)."""
+    return run_pipeline(cfg, Path(run_dir), str(cfg.stage))
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
@@ -59,7 +47,7 @@ def main(cfg: DictConfig) -> None:
     except BaseException:
         discard_failed_start(run_dir)  # a start that failed leaves no folder (psp.training.resume)
         raise
-    print(summary_text(result, run_dir))
+    print(summary(result, run_dir))
 
 
 if __name__ == "__main__":

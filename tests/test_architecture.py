@@ -24,6 +24,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("psp.training",),  # trainer, tracker, checkpoints, schedules, run folders
     ("psp.evaluation",),  # rollouts, metrics, tables, gather, figures, diagnostics
     ("psp.results",),  # run folders and results read back, for notebooks and plots
+    ("psp.pipeline",),  # a fold's stages in one run folder: policy, safety, select, test
     ("psp.train", "psp.evaluate", "psp.bench", "psp.diagnose", "psp.plot"),  # entry points
 ]
 

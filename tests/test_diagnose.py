@@ -15,7 +15,7 @@ from tests.evaluation.helpers import make_run
 def _row(seed, safe, episodes=200, filt=1, lmbda=6.0, gs=90.0, iv=20.0):
     row = {k: "" for k in SUMMARY_COLUMNS}
     row.update(source="A+B", protocol="individual", policy="agent", role="with_filter" if filt else "without_filter",
-               human="Duke", filter=filt, lmbda=lmbda if filt else math.nan, margin="forward_step+0.5" if filt else "",
+               human="Duke", filter=filt, lmbda=lmbda if filt else math.nan, margin="true_region+0.5" if filt else "",
                seed=seed, episodes=episodes, safe_rate_pct=safe, penetration_gs_pct=gs, damage_mm=45.0,
                intervention_rate_pct=iv if filt else math.nan)
     return row
@@ -38,7 +38,7 @@ def test_seeds_command(tmp_path, capsys):
         (tmp_path / str(seed) / "results.csv").write_text(to_csv([_row(seed, safe)], SUMMARY_COLUMNS))
     assert main(["seeds", str(tmp_path)]) == 0
     line = capsys.readouterr().out.splitlines()[2]  # the files in path order: 1000, then 12345
-    assert line == ("| A+B | Duke | with | 6 | forward_step+0.5 | 100, 99.5 (1000, 12345) | 400 | 99.8 | – | 90.0 "
+    assert line == ("| A+B | Duke | with | 6 | true_region+0.5 | 100, 99.5 (1000, 12345) | 400 | 99.8 | – | 90.0 "
                     "| 45.0 | 20.0 |")
     with pytest.raises(SystemExit) as err:  # no episodes.csv for the per-pedicle table
         main(["seeds", str(tmp_path), "--pedicles"])
@@ -84,3 +84,34 @@ def test_commands_on_an_untrained_run(tmp_path, one_thread, capsys):
     with pytest.raises(SystemExit) as err:
         main(["near-wall", str(run), "--pool"])
     assert err.value.code == 2 and "--pool needs at least two runs" in capsys.readouterr().err
+
+
+def test_margin_oracle_on_a_config_file(tmp_path, one_thread, capsys):
+    from omegaconf import OmegaConf
+
+    from tests.evaluation.helpers import train_config
+
+    path = tmp_path / "config.yaml"
+    path.write_text(OmegaConf.to_yaml(train_config()))
+    assert main(["margin-oracle", str(path), "--episodes", "4", "--sigmas", "0"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("Duke, 4 episodes, seed 4242: a reckless driller")
+    rows = [line.split(" | ")[1:4] for line in lines[4:] if line.startswith("| ")]
+    # the GS follower, then each rule at sigma 0 (the exact oracle: lambda 0)
+    rules = ("0", "0.5", "max_step+0.5", "true_region+0.5")
+    assert rows == [["-", "–", "–"]] + [[rule, "0.0", "0.0"] for rule in rules]
+
+
+def test_the_oracle_ensemble_is_the_true_l_safe_plus_its_noise():
+    from tensordict import TensorDict
+
+    from psp.evaluation.oracle_margin import OracleSafety
+
+    td = TensorDict(safe_distance=torch.tensor([[3.0], [0.0]]), batch_size=[2])
+    exact = OracleSafety(0.0)(td.clone())
+    assert exact["safety_mean"].tolist() == [[3.0], [0.0]] and exact["safety_std"].tolist() == [[0.0], [0.0]]
+    a, b = OracleSafety(2.0, seed=5)(td.clone()), OracleSafety(2.0, seed=5)(td.clone())
+    assert torch.equal(a["safety_mean"], b["safety_mean"]) and not torch.equal(a["safety_mean"], exact["safety_mean"])
+    assert a["safety_std"].tolist() == [[2.0], [2.0]]
+    with pytest.raises(ValueError, match="sigma must be >= 0"):
+        OracleSafety(float("nan"))

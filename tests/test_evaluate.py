@@ -109,16 +109,17 @@ def test_multirun_through_submitit_local_then_gather(tmp_path):
     """The cluster path (hydra-submitit-launcher: pickled jobs, submitit folder, one process per job)
     with submitit's local executor, then one gather over the sweep folder."""
     sweep = tmp_path / "sweep"
-    out = _run("psp.evaluate", ["-m", "policy=random", "human=Duke", "env.horizon=5", *TINY, "seed=0,1",
+    # test-set rows: the only ones a gather reports (docs/evaluation.md, "Episode sets")
+    out = _run("psp.evaluate", ["-m", "policy=random", "human=Duke,Ella", "episode_set=test", "env.horizon=5", *TINY,
                                 "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}"])
     assert out.returncode == 0, out.stderr[-3000:]
     jobs = sorted(p.parent.name for p in sweep.rglob("results.csv"))
-    assert len(jobs) == 2 and any("seed=1" in j for j in jobs), jobs
+    assert len(jobs) == 2 and any("human=Ella" in j for j in jobs), jobs
     assert list(sweep.glob(".submitit/*")), "no submitit job folder"
     g = _run("psp.evaluate", [f"gather={sweep}", f"hydra.run.dir={tmp_path / 'g'}"])
     assert g.returncode == 0, g.stderr[-3000:]
     rows = read_csv(tmp_path / "g" / "table2.csv")
-    assert sorted(r["seed"] for r in rows) == [0, 1]
+    assert sorted(r["human"] for r in rows) == ["Duke", "Ella"]
 
 
 @pytest.mark.slow
@@ -165,7 +166,7 @@ def test_gather_names_a_corrupt_results_file(tmp_path):
     bad.write_bytes(b"\xff\xfe\x00garbage")
     _refused(_run("psp.evaluate", [f"gather={tmp_path}"]), f"no readable results.csv: {bad} is not a psp results.csv")
     assert not (tmp_path / "table2").exists()
-    good = _run("psp.evaluate", ["policy=random", "human=Duke", "env.horizon=5", *TINY,
+    good = _run("psp.evaluate", ["policy=random", "human=Duke", "env.horizon=5", "episode_set=test", *TINY,
                                  f"hydra.run.dir={tmp_path / 'ev'}"])
     assert good.returncode == 0, good.stderr[-3000:]
     out = _run("psp.evaluate", [f"gather={tmp_path}", f"hydra.run.dir={tmp_path / 'g'}"])

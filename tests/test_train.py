@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -73,7 +74,7 @@ def test_smoke_leaves_a_complete_run_folder(smoke_run):
     for policy in ("without_filter", "with_filter"):
         for k in ("safe_rate_pct", "penetration_mm", "penetration_gs_mm", "damage_mm"):
             assert k in result[policy]
-    assert result["with_filter"]["side_guard"] is False  # safety.side_guard's default, recorded
+    assert result["with_filter"]["true_side_guard"] is False  # safety.true_side_guard's default, recorded
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run missing"
 
 
@@ -100,8 +101,8 @@ def test_resume_continues_from_last_checkpoint(smoke_run):
     stop = before["frames"] + 512
     # a run folder from before algo.stop_frames existed: the key is the schema's, so it applies
     config = run_dir / "config.yaml"
-    config.write_text(config.read_text().replace("  stop_frames: null\n", ""))
-    assert "stop_frames" not in config.read_text()
+    config.write_text(re.sub(r"(?m)^  stop_frames: null\n", "", config.read_text(), count=1))  # algo's only
+    assert "\n  stop_frames" not in config.read_text()
     out = _run([f"resume={run_dir}", f"algo.total_frames={target}", f"algo.stop_frames={stop}", "logger.mode=disabled"])
     assert out.returncode == 0, out.stderr[-3000:]
     mid = load_checkpoint(run_dir)
@@ -188,7 +189,7 @@ def test_safety_ensemble_on_the_fine_view_with_pose_states(smoke_run, tmp_path):
     new_dir = tmp_path / "fine"
     out = _run(["+experiment=smoke", f"init_from={run_dir}", "algo.train_policy=false", "algo.total_frames=1024",
                 "env.fine_obs_shape=[8,8,8]", "env.fine_obs_cell=4.0", "safety.obs_key=observation_fine",
-                "safety.pose_states.num_states=64", "safety.side_guard=true",
+                "safety.pose_states.num_states=64", "safety.true_side_guard=true",
                 f"hydra.run.dir={new_dir}", "logger.mode=disabled"])
     assert out.returncode == 0, out.stderr[-3000:]
     state = load_checkpoint(new_dir)

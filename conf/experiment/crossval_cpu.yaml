@@ -1,10 +1,13 @@
 # @package _global_
-# The cross-validation protocol with the individual recipe (conf/experiment/individual_cpu.yaml:
-# its shaping, mirror, discount, curriculum, l_max and ensemble settings): experiments/crossval_fats_cpu/README.md.
+# The policy of the reported Fats hold-out (experiments/crossval_fats_cpu/README.md): the cross-validation
+# recipe's policy stage only, with the filter rule and extra lambdas its evaluation used.
 #   python -m psp.train +experiment=crossval_cpu holdout=Fats num_threads=1 seed=0 hydra.run.dir=runs/crossval_mirror
 defaults:
-  - individual_cpu
+  - crossval
   - _self_
-protocol: crossval
-algo:
-  stop_frames: 3100000  # rounded up to 3,104,000 (485 batches), where the reported run stopped
+pipeline:
+  stages: [policy]
+safety:
+  margin_mode: constant
+  margin: 0.0
+  eval_lmbdas: [0, 4]  # the final evaluation's extra filter lambdas

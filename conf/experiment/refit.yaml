@@ -7,9 +7,12 @@
 defaults:
   - individual
   - _self_
+pipeline:
+  stages: [policy]  # one training run (the recipe's safety stage is this, inside the run folder)
 algo:
   train_policy: false  # PPO's update and GAE are skipped; the actor and critic stay init_from's
   start_align: 0.0     # the policy's own start distribution: the method's
+  start_align_until: 0.5  # no effect at start_align 0; the value the reported refits' configs hold
   # the schedule runs over 2 M frames, collection stops at 1.27 M (rounded up to 1,273,600): run
   # longer, the quantile ensemble grew less cautious (README, "What we tried": 99.9 % at 2.06 M)
   total_frames: 2000000
@@ -28,6 +31,7 @@ safety:
     offset_mm: 5.0
     tilt_rad: 0.15
     depth_mm: [-5.0, 25.0]
-  # the filter the run's final evaluation uses: the tip region's forward step + 0.5 mm of motion noise
-  margin_mode: forward_step
+  # the filter of the reported numbers (README, "The filter"): the tip region's forward step + 0.5 mm of
+  # motion noise, the ablation that reads the simulator's true tip region (the run-time rule: max_step)
+  margin_mode: true_region
   margin: 0.5

@@ -25,3 +25,20 @@ evaluation:
   num_envs: 16
 checkpoint:
   every_batches: 2
+# every stage of the pipeline (docs/pipeline.md) on a toy budget: a safety stage of two batches, two
+# lambdas on 16 validation episodes, 16 + 16 test episodes
+pipeline:
+  stages: [policy, safety, select, test]
+  safety:
+    total_frames: 1024
+    overrides:
+      algo:
+        start_align: 0.0
+  select:
+    lmbdas: [0.0, 2.0]
+episodes:
+  validation:
+    episodes: 16
+  test:
+    episodes: 16
+    safe_rate_episodes: 16

@@ -63,7 +63,8 @@ def check_device(key: str, device: Any) -> torch.device:
 
 def check_train_config(cfg: Any) -> None:
     """Refuse a training config (a typed ``TrainConfig``) whose values cannot train, before anything is built
-    or written: the first bad key raises (``check_range``, ``check_device``)."""
+    or written: the first bad key raises (``check_range``, ``check_device``, and
+    ``episode_sets.check_disjoint``: the episode sets never overlap)."""
     a, ck, lg, ev = cfg.algo, cfg.checkpoint, cfg.logger, cfg.evaluation
     whole = {"algo.total_frames": a.total_frames, "algo.frames_per_batch": a.frames_per_batch,
              "algo.minibatch_size": a.minibatch_size, "algo.ppo_epochs": a.ppo_epochs,
@@ -76,3 +77,35 @@ def check_train_config(cfg: Any) -> None:
     for key, value in (("algo.lr", a.lr), ("safety.lr", cfg.safety.lr)):
         check_range(key, value, 0, low_open=True)
     check_device("device", cfg.device)
+    from psp.config.episode_sets import check_disjoint, episode_set
+
+    check_disjoint(cfg)  # training, validation and test episodes never overlap
+    val = episode_set(cfg, "validation")
+    if int(ev.episodes) > val.size:  # the run's own evaluation draws from the validation set
+        raise ValueError(f"evaluation.episodes={ev.episodes} is more than the validation set holds "
+                         f"(episodes.validation.episodes={val.episodes}): lower it or enlarge the set")
+    from psp.models.safety import check_margin_mode
+
+    check_margin_mode("safety.margin_mode", cfg.safety.margin_mode)
+    check_pipeline(cfg)
+
+
+#: the stages a run folder can hold, in their order (psp.pipeline.stages runs them)
+STAGES: tuple[str, ...] = ("policy", "safety", "select", "test")
+STAGES_FILE = "stages.json"  # a pipeline run folder's record of its finished stages
+
+
+def check_pipeline(cfg: Any) -> None:
+    """``pipeline.stages`` starts with policy and keeps the order of ``STAGES``; ``stage`` is "all" or one of them;
+    the safety stage has frames; else a one-line ``ValueError`` naming the key."""
+    configured = [str(s) for s in cfg.pipeline.stages]
+    if not configured or configured[0] != "policy" or configured != [s for s in STAGES if s in configured] \
+            or len(set(configured)) != len(configured):
+        raise ValueError(f"pipeline.stages={configured} must start with policy and list stages of {list(STAGES)} "
+                         "in that order")
+    if cfg.stage not in ("all", *configured):
+        raise ValueError(f"stage={cfg.stage!r} is not a stage of this run: choose all or one of {configured} "
+                         "(pipeline.stages)")
+    if "safety" in configured:
+        check_range("pipeline.safety.total_frames", cfg.pipeline.safety.total_frames, low=1, integer=True)
+    check_range("pipeline.select.safe_rate_pct", cfg.pipeline.select.safe_rate_pct, 0, 100)

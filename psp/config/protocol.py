@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from omegaconf import DictConfig, OmegaConf
 
+from psp.config.renamed import rename_filter_keys
 from psp.config.schema import PROTOCOLS, TrainConfig
 
 # the base config alone is no recipe (conf/config.yaml sets protocol: null): each conf/experiment/*.yaml sets one
@@ -19,9 +20,10 @@ NO_EXPERIMENT = ("no experiment chosen: add +experiment=individual human=<name> 
 
 def typed(cfg: DictConfig | dict) -> DictConfig:
     """Merge ``cfg`` onto the ``TrainConfig`` schema: unknown keys and wrong types fail here
-    with the key's full name (Hydra does the same at composition; this covers saved configs)."""
+    with the key's full name (Hydra does the same at composition; this covers saved configs). The
+    filter's earlier key names are read under the current ones first (``psp.config.renamed``)."""
     schema = OmegaConf.structured(TrainConfig)
-    merged = OmegaConf.merge(schema, cfg)
+    merged = OmegaConf.merge(schema, rename_filter_keys(cfg))
     OmegaConf.set_struct(merged, True)
     return merged
 

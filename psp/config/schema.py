@@ -106,11 +106,14 @@ class SafetyConfig:
     # expectile != 0.5 and quantile, not both (psp/objectives/safety.py, docs/training.md)
     quantile: float | None = None
     lmbda: float = 1.0  # filter: intervene where mean - lmbda * std < margin
-    margin: float = 0.0  # filter margin in mm (0 = paper); forward_step mode: a buffer added to the step
-    margin_mode: str = "constant"  # constant | forward_step (margin = forward step of the tip's region + margin)
-    # filter: also replace sideways / turning steps by backward while the tip is out of bone and the
-    # shaft in cancellous bone (SafetyFilter docstring; not in the method)
-    side_guard: bool = False
+    margin: float = 0.0  # filter margin in mm (0 = paper); max_step / true_region: a buffer added to the step
+    # constant (margin) | max_step (largest forward step over the tip regions + margin; run-time information
+    # only) | true_region (the forward step of the tip's true region + margin: an ablation that reads the
+    # simulator's true tip_region, which the system does not have at run time; docs/training.md)
+    margin_mode: str = "constant"
+    # ablation (reads the true tip_region and penetration_mm; not in the method): also replace sideways /
+    # turning steps by backward while the tip is out of bone and the shaft in cancellous bone (SafetyFilter)
+    true_side_guard: bool = False
     filter_during_training: bool = False  # run the filter inside the training rollouts
     eval_lmbdas: list[float] = field(default_factory=list)  # extra lambdas for the final evaluation
 
@@ -201,6 +204,61 @@ class EvaluationConfig:
 
 
 @dataclass
+class EpisodeSetConfig:
+    """One evaluation episode set (psp.config.episode_sets): its base seed and size."""
+
+    seed: int  # base seed of the set's chunk seeds; >= 2^24 (16,777,216), above every training seed
+    episodes: int  # episodes per policy and human
+
+
+@dataclass
+class TestSetConfig(EpisodeSetConfig):
+    """The test set: the reported numbers, evaluated once per final artefact."""
+
+    safe_rate_episodes: int = 0  # further episodes from the same seed for the safe rate (with the filter)
+
+
+@dataclass
+class EpisodesConfig:
+    """The evaluation episode sets, disjoint from each other and from the training seeds (check_disjoint)."""
+
+    # every choice (lambda, margin, checkpoint, stopping point) and the run's own eval.json
+    validation: EpisodeSetConfig = field(default_factory=lambda: EpisodeSetConfig(seed=100_000_000, episodes=400))
+    # the reported numbers (the paper's 200 episodes, and 1,000 more for the safe rate)
+    test: TestSetConfig = field(default_factory=lambda: TestSetConfig(seed=200_000_000, episodes=200,
+                                                                      safe_rate_episodes=1000))
+
+
+@dataclass
+class SafetyStageConfig:
+    """The pipeline's safety stage: a fresh ensemble for the fixed policy (psp.pipeline.stages.safety_config)."""
+
+    total_frames: int = 0  # the stage's schedule; >= 1 when "safety" is in pipeline.stages
+    stop_frames: int | None = None  # collection stops here (the schedules still over total_frames)
+    seed_offset: int = 1  # the stage's seed is the run's + this
+    overrides: Any = None  # a config fragment applied on top of the run's for this stage, e.g. {safety: {epochs: 4}}
+
+
+@dataclass
+class SelectStageConfig:
+    """The pipeline's select stage: the filter's lambda on the validation episodes (psp.pipeline.select)."""
+
+    lmbdas: list[float] = field(default_factory=lambda: [0.0, 1.0, 2.0, 4.0, 6.0, 8.0, 12.0])
+    safe_rate_pct: float = 100.0  # the smallest lambda at least this safe on validation is chosen
+
+
+@dataclass
+class PipelineConfig:
+    """Which stages a run folder holds (psp.pipeline.stages: policy, safety, select, test) and their settings."""
+
+    stages: list[str] = field(default_factory=lambda: ["policy"])
+    # episodes per pedicle of the import gate before training on anatomy=nifti / mesh (0 = off; docs/real_anatomy.md)
+    import_check_episodes: int = 20
+    safety: SafetyStageConfig = field(default_factory=SafetyStageConfig)
+    select: SelectStageConfig = field(default_factory=SelectStageConfig)
+
+
+@dataclass
 class TrainConfig:
     """Root of ``conf/config.yaml``."""
 
@@ -223,6 +281,9 @@ class TrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    episodes: EpisodesConfig = field(default_factory=EpisodesConfig)  # the evaluation episode sets
+    stage: str = "all"  # all | policy | safety | select | test: one stage of pipeline.stages, or every one
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
 
 def register_configs() -> None:

@@ -4,11 +4,15 @@
 
 Under the folder (searched recursively):
 - run folders (``config.yaml`` + ``checkpoints/``, from ``python -m psp.train``, single runs or
-  Hydra multiruns of both protocols): their newest ``evaluation/*/results.csv`` is used; a run
-  folder without one is evaluated first (``evaluate_missing``, method section 10 defaults) into
-  ``<run>/evaluation/<timestamp>-<4 hex>/``.
+  Hydra multiruns of both protocols): their ``evaluation/*/results.csv`` files are read; a run
+  folder without one that holds test rows is evaluated first on its test set (``evaluate_missing``,
+  method section 10 defaults) into ``<run>/evaluation/<timestamp>-<4 hex>/``.
 - any other ``results.csv`` (scripted references ``outputs/evaluate/gs_follower__Duke/...``, the
   jobs of a ``-m safety.lmbda=...`` multirun).
+
+Only rows on the test set (``episode_set`` "test", psp.config.episode_sets) make the table: the others
+(validation, custom, and files from before the column) are left out with one warning line naming how many
+and from where, and a gather with no test row is refused.
 
 A results.csv that cannot be read (not text, other columns, values that do not parse) is named in the
 error when it is the only one, and otherwise left out with a warning (logged, and listed in table2.md's
@@ -31,13 +35,15 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from psp.config.checks import STAGES_FILE
 from psp.config.run_dir import unique_suffix
 from psp.evaluation import atomic
 from psp.evaluation.evaluator import is_run_folder
-from psp.evaluation.tables import SUMMARY_COLUMNS, lambda_label, read_csv, results_markdown, to_csv
+from psp.evaluation.tables import SUMMARY_COLUMNS, lambda_label, read_csv, results_markdown, row_episode_set, to_csv
 from psp.training.checkpoints import checkpoint_path
 
 RESULTS_NAME = "results.csv"
+TEST = "test"  # the only episode set Table 2 reports
 TABLE_NAME = "table2"
 KEY_COLUMNS = ("source", "policy", "human", "role", "filter")  # what rows are told apart by (with lmbda, seed)
 
@@ -49,15 +55,23 @@ def find_run_folders(root: str | Path) -> list[Path]:
     root = Path(root)
     found = [root] if is_run_folder(root) else []
     found += [p.parent for p in root.rglob("config.yaml") if is_run_folder(p.parent) and p.parent != root
-              and "evaluation" not in p.parent.relative_to(root).parts]
+              and "evaluation" not in p.parent.relative_to(root).parts
+              and not (p.parent.parent / STAGES_FILE).is_file()]  # a pipeline's safety stage: not a row
     return sorted(set(found))
 
 
-def newest_evaluation(run_dir: str | Path) -> Path | None:
-    """The newest ``<run>/evaluation/*/results.csv`` (by modification time), or None."""
-    files = sorted((f for f in Path(run_dir).glob(f"evaluation/*/{RESULTS_NAME}") if not atomic.is_staging(f)),
-                   key=lambda p: p.stat().st_mtime)
-    return files[-1] if files else None
+def newest_test_evaluation(run_dir: str | Path) -> Path | None:
+    """The newest ``<run>/evaluation/*/results.csv`` or ``<run>/test/results.csv`` (a pipeline's test stage, by
+    modification time) with rows on the test set, or None."""
+    found = [*Path(run_dir).glob(f"evaluation/*/{RESULTS_NAME}"), *Path(run_dir).glob(f"test/{RESULTS_NAME}")]
+    files = sorted((f for f in found if not atomic.is_staging(f)), key=lambda p: p.stat().st_mtime)
+    for f in reversed(files):
+        try:
+            if any(row_episode_set(r) == TEST for r in read_results(f)):
+                return f
+        except ValueError:  # an unreadable file is named by the gather itself
+            continue
+    return None
 
 
 def find_results(root: str | Path) -> list[Path]:
@@ -142,6 +156,27 @@ def _combine(per_file: Mapping[Path, list[dict]], root: Path | None) -> list[dic
     return out
 
 
+def test_rows(per_file: Mapping[Path, list[dict]], root: Path) -> tuple[dict[Path, list[dict]], str]:
+    """(each file's rows on the test set, one line saying how many other rows were left out and from where;
+    "" when none were); a one-line ``ValueError`` when no row is on the test set. A row from before the
+    ``episode_set`` column counts as "custom"."""
+    kept: dict[Path, list[dict]] = {}
+    other: dict[tuple[str, str], int] = {}
+    for f, rows in per_file.items():
+        kept[f] = [r for r in rows if row_episode_set(r) == TEST]
+        for r in rows:
+            if row_episode_set(r) != TEST:
+                where = str(f.relative_to(root)) if root in f.parents else str(f)
+                other[(where, row_episode_set(r))] = other.get((where, row_episode_set(r)), 0) + 1
+    n = sum(other.values())
+    places = ", ".join(f"{k} {name} in {where}" for (where, name), k in sorted(other.items()))
+    if not any(kept.values()):
+        raise ValueError(f"gather={root}: no row on the test set in {len(per_file)} results file(s) ({n} rows of "
+                         f"other sets: {places}): evaluate with python -m psp.evaluate run=<run> episode_set=test")
+    kept = {f: rows for f, rows in kept.items() if rows}
+    return kept, (f"left out {n} row(s) not on the test set: {places}" if n else "")
+
+
 def gather(root: str | Path, out_dir: str | Path | None = None, evaluate_missing: bool = True,
            evaluate_run: Callable[[Path, Path], object] | None = None,
            figures: bool = True) -> tuple[list[dict], dict[str, Path]]:
@@ -158,7 +193,7 @@ def gather(root: str | Path, out_dir: str | Path | None = None, evaluate_missing
         raise FileNotFoundError(f"gather={root}: no such folder")
     out = Path(out_dir) if out_dir is not None else root / TABLE_NAME
     for run_dir in find_run_folders(root):
-        if newest_evaluation(run_dir) is None:
+        if newest_test_evaluation(run_dir) is None:
             if not evaluate_missing:
                 continue
             if not checkpoint_path(run_dir, "last").is_file():
@@ -183,6 +218,10 @@ def gather(root: str | Path, out_dir: str | Path | None = None, evaluate_missing
     if problems:  # one bad file does not hide the rest; the table says which one it left out
         log.warning("gather=%s: skipped %d unreadable results file(s): %s", root, len(problems), "; ".join(problems))
         notes += [f"skipped: {p}" for p in problems]
+    per_file, left_out = test_rows(per_file, root)
+    if left_out:  # Table 2 reports test episodes only (docs/evaluation.md, "Episode sets")
+        log.warning("gather=%s: %s", root, left_out)
+        notes.append(left_out)
     summary = _combine(per_file, root)
     paths: dict[str, Path] = {}
     try:  # the figure first: a failure leaves none of the outputs

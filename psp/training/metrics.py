@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -27,6 +28,10 @@ class Metrics:
         if mode != "disabled":
             from torchrl.record.loggers import WandbLogger
 
+            # wandb's own banner and run summary are about 34 lines per run; one line of ours says where the
+            # run is (WANDB_SILENT=false in the environment brings wandb's back)
+            os.environ.setdefault("WANDB_SILENT", "true")
+
             self.loggers.append(
                 WandbLogger(
                     exp_name=run_name,
@@ -40,6 +45,8 @@ class Metrics:
                     log_env_packages=False,
                 )
             )
+            log.info("wandb: %s run in %s%s", mode, run_dir / "wandb",
+                     " (upload it later with: wandb sync <that folder>/offline-run-*)" if mode == "offline" else "")
 
     def log(self, metrics: dict[str, float], step: int) -> None:
         """Write the values of ``metrics`` at ``step`` (frames); None is skipped, a NaN or infinity is

@@ -26,7 +26,7 @@ def test_default_config_composes_and_is_typed():
 def test_safety_encoder_keys_override_the_models_one_by_one():
     """safety.encoder is a node of nulls (each = model.encoder's value), so one key can be set on
     the command line; an old checkpoint's null node means model.encoder's CNN."""
-    cfg = typed(compose_train("+experiment=individual", "human=Duke", "safety.encoder.channels=[32,64]"))
+    cfg = typed(compose_train("+experiment=smoke", "safety.encoder.channels=[32,64]"))
     agent = make_agent((32, 32, 16), cfg.model, cfg.safety)
     convs = [m for m in agent.ensemble.encoder.modules() if isinstance(m, torch.nn.Conv3d)]
     assert [c.out_channels for c in convs] == [32, 64]

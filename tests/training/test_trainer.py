@@ -66,7 +66,7 @@ def test_learns_to_drill_safely_on_an_easy_variant(tmp_path, monkeypatch):
     reaches bone but drills on through it (unsafe, so about 0 too). After training the agent
     must stop in the bone: well above both.
     """
-    from psp.evaluation.after_training import EVAL_SEED_OFFSET, evaluate_after_training, summarize_run
+    from psp.evaluation.after_training import evaluate_after_training, summarize_run
     from psp.evaluation.rollout import rollout
     from psp.policies import make_policy
     from psp.training import trainer as T
@@ -91,7 +91,7 @@ def test_learns_to_drill_safely_on_an_easy_variant(tmp_path, monkeypatch):
     random_ = summary(make_policy("random", env))
     initial = summary(trainer.agent.policy(False))
     trainer.run(Metrics(tmp_path, cfg, "easy"))
-    final_env = aligned(cfg, trainer.instances, num_envs=32, seed=int(cfg.seed) + EVAL_SEED_OFFSET, augment=False)
+    final_env = aligned(cfg, trainer.instances, num_envs=32, seed=cfg.episodes.validation.seed, augment=False)
     result = evaluate_after_training(cfg, trainer.agent, trainer.protocol, trainer.frames, env=final_env)
     result = result["without_filter"]
     gs = trainer.instances[0].gs.ideal_penetration_mm
