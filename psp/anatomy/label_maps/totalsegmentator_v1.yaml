@@ -1,5 +1,5 @@
 # TotalSegmentator v1, task "total" (104 classes). Label values from TotalSegmentator's
-# class map (map_to_binary.py, "total" in v1.x); see shared/data/README.md.
+# class map (map_to_binary.py, "total" in v1.x); see docs/data.md.
 # Which structure becomes which psp tissue (method section 1):
 #   vertebrae   -> the lumbar levels to import (cortical shell + cancellous core, one grid each)
 #   bone        -> the other vertebrae (T12.., sacrum): cortex + cancellous too, never a target

@@ -1,5 +1,5 @@
 # TotalSegmentator v2, task "total" (117 classes). Label values from TotalSegmentator's
-# class map (map_to_binary.py, "total" in v2.x); see shared/data/README.md.
+# class map (map_to_binary.py, "total" in v2.x); see docs/data.md.
 # Roles as in totalsegmentator_v1.yaml. v2 labels the spinal cord (79, no-go); it ends near
 # L1-L2, so the canal is still taken from the hole of each vertebral ring as well.
 # Any other non-zero label (anything not named here) is free tissue inside the body.
