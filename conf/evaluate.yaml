@@ -27,6 +27,7 @@ safety:                  # filter overrides on top of the checkpoint's (null = k
   margin: null
   margin_mode: null      # constant | max_step | true_region (ablation: reads the true tip region)
   true_side_guard: null  # true: the ablation that backs out of sideways / turning steps, read from the true state
+  source: null           # oracle: the privileged shield, the true l_safe for the ensemble ("... oracle (privileged)")
 references: []           # scripted policies on the same episodes, e.g. [gs_follower,random]
 pool: []                 # run folders (their <which>.pt) / checkpoints whose safety ensembles join the filter (heads pooled), e.g. [runs/B]
 device: cpu

@@ -30,6 +30,7 @@ margin: 0.0                # mm; 0 = the paper's rule (max_step / true_region: a
 # constant | max_step (largest forward step over the regions + margin; run-time information only) |
 # true_region (ablation: the forward step of the tip's true region + margin, read from the simulator)
 margin_mode: constant
+source: ensemble           # what the filter reads: ensemble | oracle (privileged: the true l_safe, safety=oracle)
 true_side_guard: false     # ablation (reads the true state): back out of side / turning steps, tip out, shaft in bone
 filter_during_training: false
 eval_lmbdas: []            # extra lambdas evaluated at the end (no retraining)

@@ -93,6 +93,7 @@ def check_train_config(cfg: Any) -> None:
 #: the stages a run folder can hold, in their order (psp.pipeline.stages runs them)
 STAGES: tuple[str, ...] = ("policy", "safety", "select", "test")
 STAGES_FILE = "stages.json"  # a pipeline run folder's record of its finished stages
+SUPERSEDED = "superseded"  # a pipeline's outputs that an earlier stage invalidated: kept, never reported
 
 
 def check_pipeline(cfg: Any) -> None:

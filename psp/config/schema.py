@@ -114,6 +114,10 @@ class SafetyConfig:
     # ablation (reads the true tip_region and penetration_mm; not in the method): also replace sideways /
     # turning steps by backward while the tip is out of bone and the shaft in cancellous bone (SafetyFilter)
     true_side_guard: bool = False
+    # what the filter reads as m and s: ensemble (the method, run-time information) | oracle (the privileged
+    # shield: the simulator's true l_safe, spread 0, what a perfect ensemble would give with the same rule;
+    # never a run-time filter; the ensemble still trains; conf/safety/oracle.yaml, docs/training.md)
+    source: str = "ensemble"
     filter_during_training: bool = False  # run the filter inside the training rollouts
     eval_lmbdas: list[float] = field(default_factory=list)  # extra lambdas for the final evaluation
 

@@ -33,6 +33,8 @@ class SafetyOverrides:
     margin_mode: str | None = None  # constant | max_step | true_region (ablation: reads the true tip region)
     # ablation (reads the true state): also replace sideways / turning steps with the tip out of bone, the shaft in it
     true_side_guard: bool | None = None
+    # ensemble | oracle: the privileged oracle shield (the true l_safe as m, s = 0) on any run's policy
+    source: str | None = None
 
 
 @dataclass

@@ -163,12 +163,14 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
 
     Args:
         checkpoint: a .pt written by ``psp.train`` (``psp.training.checkpoints.save_checkpoint``).
-        safety: filter overrides {lmbda, margin, margin_mode, true_side_guard} (None values keep the
-            checkpoint's). A checkpoint under the filter's earlier key names loads through ``typed``
-            (``psp.config.renamed``: margin_mode forward_step is true_region, side_guard true_side_guard).
+        safety: filter overrides {lmbda, margin, margin_mode, true_side_guard, source} (None values keep the
+            checkpoint's; source "oracle": the privileged oracle shield on this policy). A checkpoint
+            under the filter's earlier key names loads through ``typed`` (``psp.config.renamed``:
+            margin_mode forward_step is true_region, side_guard true_side_guard).
         device: torch device of the networks.
     """
     from psp.models import make_agent
+    from psp.models.safety import ORACLE_LABEL
 
     path = Path(checkpoint)
     state = load_checkpoint(path)
@@ -191,6 +193,8 @@ def load_agent(checkpoint: str | Path, safety: Mapping[str, Any] | None = None,
     agent.filter.to(device)
     run_dir = path.parent.parent if path.parent.name == "checkpoints" else None
     source = run_dir.name if run_dir is not None else str(path)
+    if agent.filter.source == "oracle":  # the privileged shield's rows never pass for the run's own filter's
+        source = f"{source} {ORACLE_LABEL}"
     return LoadedAgent(source=source, checkpoint=path, run_dir=run_dir, config=cfg, protocol=resolve_protocol(cfg),
                        agent=agent, grid_shape=grid_shape, frames=int(state["frames"]), safety_grid_shape=safety_shape)
 
@@ -223,6 +227,9 @@ def pool_ensembles(loaded: LoadedAgent, others: Sequence[LoadedAgent]) -> Loaded
 
     if not others:
         return loaded
+    if loaded.agent.filter.source == "oracle":
+        raise ValueError("pool=[...] gives the filter more ensemble heads, but safety.source=oracle feeds it the "
+                         "true l_safe instead: drop pool=[...] or safety.source=oracle")
     everyone = (loaded, *others)
     if any(a.pooled for a in everyone):
         raise ValueError("pool_ensembles takes checkpoints loaded one by one (load_agent): pool them all in one call")

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from psp.config.checks import STAGES_FILE
+from psp.config.checks import STAGES_FILE, SUPERSEDED
 from psp.config.run_dir import unique_suffix
 from psp.evaluation import atomic
 from psp.evaluation.evaluator import is_run_folder
@@ -56,7 +56,8 @@ def find_run_folders(root: str | Path) -> list[Path]:
     found = [root] if is_run_folder(root) else []
     found += [p.parent for p in root.rglob("config.yaml") if is_run_folder(p.parent) and p.parent != root
               and "evaluation" not in p.parent.relative_to(root).parts
-              and not (p.parent.parent / STAGES_FILE).is_file()]  # a pipeline's safety stage: not a row
+              and not (p.parent.parent / STAGES_FILE).is_file()  # a pipeline's safety stage: not a row
+              and SUPERSEDED not in p.parent.relative_to(root).parts]
     return sorted(set(found))
 
 
@@ -77,8 +78,8 @@ def newest_test_evaluation(run_dir: str | Path) -> Path | None:
 def find_results(root: str | Path) -> list[Path]:
     """Every results.csv under ``root``, oldest first (result sets still being written skipped)."""
     root = Path(root)
-    return sorted((f for f in root.rglob(RESULTS_NAME) if not atomic.is_staging(f.relative_to(root))),
-                  key=lambda p: p.stat().st_mtime)
+    return sorted((f for f in root.rglob(RESULTS_NAME) if not atomic.is_staging(f.relative_to(root))
+                   and SUPERSEDED not in f.relative_to(root).parts), key=lambda p: p.stat().st_mtime)
 
 
 def _key(r: Mapping) -> tuple:

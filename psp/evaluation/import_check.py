@@ -250,7 +250,7 @@ def require_import_check(anatomy: Any, env_cfg: Any = None, **kwargs) -> ImportC
     Synthetic anatomy (no ``source`` key, or ``source: synthetic``) is not checked: returns None.
     The training pipeline calls this before the policy stage on ``anatomy=nifti`` / ``anatomy=mesh``."""
     node = dict(anatomy) if isinstance(anatomy, Mapping) or hasattr(anatomy, "keys") else {}
-    if str(node.get("source", "synthetic")) not in ("nifti", "mesh"):
+    if str(node.get("source", "synthetic")) == "synthetic":  # every other source is imported: checked
         return None
     report = check_anatomy(anatomy, env_cfg, **kwargs)
     if not report.passed:

@@ -9,7 +9,8 @@ and the policy is a reckless driller: the GS follower (``psp.policies``) with it
 rules off, so it keeps stepping forward along the GS line, past the GS exit, and backs out only
 once unsafe. Only the filter stops it. Every rule runs on the same episodes (the same seed): safe
 episodes (%), penetration (% of the GS) and interventions (% of the steps) per (rule, sigma,
-lambda). The oracle reads the true l_safe: this is a diagnostic of the rules, never a filter.
+lambda). The oracle (``psp.models.safety.OracleSafety``, the oracle shield's input at sigma 0) reads the
+true l_safe: this is a diagnostic of the rules, never a run-time filter.
 Command line: ``python -m psp.diagnose margin-oracle``; results: docs/training.md, "The filter
 reads run-time information".
 """
@@ -18,17 +19,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictSequential
 
 from psp.config import forward_steps
 from psp.evaluation.after_training import gs_ideals, summarize_run
 from psp.evaluation.evaluator import build_human_instances, make_eval_env
 from psp.evaluation.rollout import rollout
 from psp.evaluation.tables import fmt_cell, markdown_grid
-from psp.models.safety import FilterSettings, SafetyFilter
+from psp.models.safety import FilterSettings, OracleSafety, SafetyFilter
 from psp.policies import make_policy
 
 #: the GS follower's keywords that switch its own stopping rules off (mm): forward whatever l_safe and depth
@@ -36,26 +35,6 @@ RECKLESS = {"depth_margin": -1.0e6, "safe_margin_mm": -1.0e6, "backoff_safe_mm":
 #: (margin_mode, margin mm) of the rules compared by default
 RULES: tuple[tuple[str, float], ...] = (("constant", 0.0), ("constant", 0.5), ("max_step", 0.5),
                                         ("true_region", 0.5))
-
-
-class OracleSafety(TensorDictModuleBase):
-    """Reads "safe_distance" float[*B, 1] (the true l_safe, mm); writes "safety_mean" = l_safe + e,
-    e ~ N(0, sigma^2) from its own generator, and "safety_std" = sigma, both float[*B, 1] mm."""
-
-    def __init__(self, sigma: float, seed: int = 0):
-        super().__init__()
-        if not sigma >= 0:
-            raise ValueError(f"sigma must be >= 0 mm, got {sigma}")
-        self.sigma = float(sigma)
-        self.generator = torch.Generator().manual_seed(int(seed))
-        self.in_keys, self.out_keys = ["safe_distance"], ["safety_mean", "safety_std"]
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        l_safe = td.get("safe_distance").float()
-        noise = torch.randn(l_safe.shape, generator=self.generator).to(l_safe.device) * self.sigma
-        td.set("safety_mean", l_safe + noise)
-        td.set("safety_std", torch.full_like(l_safe, self.sigma))
-        return td
 
 
 def score_rules(cfg: DictConfig, human: str, episodes: int = 200, seed: int = 4242,

@@ -31,6 +31,7 @@ from psp.core.frames import angle_to_gs
 from psp.core.instance import Instance
 from psp.evaluation.metrics import GRADES, NOT_PLACED, DrillGrader
 from psp.evaluation.rollout import Trajectories
+from psp.models.safety import ORACLE_LABEL
 
 #: labels that identify which evaluation a row belongs to
 LABEL_COLUMNS: tuple[str, ...] = ("source", "protocol", "policy", "role", "human", "filter", "lmbda", "margin",
@@ -205,8 +206,11 @@ def markdown_grid(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
 
 
 def _who(r: Mapping) -> str:
-    """Row label: the protocol for a learned policy, the policy's name for a reference."""
-    return r["policy"] if r["role"] == "reference" else str(r["protocol"])
+    """Row label: the protocol for a learned policy (the oracle shield's rows, whose source ends with
+    " oracle (privileged)", say so too), the policy's name for a reference."""
+    if r["role"] == "reference":
+        return r["policy"]
+    return f"{r['protocol']} {ORACLE_LABEL}" if str(r["source"]).endswith(ORACLE_LABEL) else str(r["protocol"])
 
 
 def table2_markdown(summary: Sequence[Mapping]) -> str:

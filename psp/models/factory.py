@@ -13,7 +13,7 @@ from torchrl.modules import ProbabilisticActor
 
 from psp.models.actor_critic import NUM_ACTIONS, OBS_KEY, make_actor_critic
 from psp.models.encoder import GridEncoder
-from psp.models.safety import FilterSettings, SafetyEnsemble, SafetyFilter, make_safety_module
+from psp.models.safety import FilterSettings, OracleSafety, SafetyEnsemble, SafetyFilter, make_safety_module
 
 
 def _as_kwargs(section: Any) -> dict:
@@ -40,7 +40,7 @@ class Agent:
         value: "observation" -> "state_value" on its own (GAE).
         ensemble: the ``SafetyEnsemble`` nn.Module (trained by ``SafetyEnsembleLoss``).
         safety: TensorDict wrapper of ``ensemble`` -> "safety_pred", "safety_mean", "safety_std".
-        filter: the ``SafetyFilter``.
+        filter: the ``SafetyFilter``; its ``source`` says what the filtered policy feeds it (``filter_input``).
     """
 
     actor: ProbabilisticActor
@@ -50,15 +50,21 @@ class Agent:
     safety: TensorDictModule
     filter: SafetyFilter
 
+    def filter_input(self) -> TensorDictModuleBase:
+        """What writes the filter's "safety_mean" and "safety_std": ``safety`` (the ensemble, run-time
+        information), or for ``filter.source == "oracle"`` the exact ``OracleSafety`` (the true l_safe as
+        m, s = 0: the privileged shield; it reads "safe_distance", which only the simulator has)."""
+        return OracleSafety(0.0) if self.filter.source == "oracle" else self.safety
+
     def policy(self, with_filter: bool) -> TensorDictModuleBase:
-        """Rollout policy: the actor alone, or actor -> safety ensemble -> filter."""
+        """Rollout policy: the actor alone, or actor -> safety ensemble (or the oracle) -> filter."""
         if not with_filter:
             return self.actor
-        return TensorDictSequential(self.actor, self.safety, self.filter)
+        return TensorDictSequential(self.actor, self.filter_input(), self.filter)
 
     def with_filter(self, **changes) -> Agent:
         """This agent with a new filter whose settings are this one's with ``changes``
-        (``FilterSettings`` fields: lmbda, margin, margin_mode, forward_steps, true_side_guard), on the
+        (``FilterSettings`` fields: lmbda, margin, margin_mode, forward_steps, true_side_guard, source), on the
         ensemble's device; the networks are shared, this agent's filter is unchanged."""
         device = next(self.ensemble.parameters()).device
         return dataclasses.replace(self, filter=self.filter.replace(**changes).to(device))
@@ -84,7 +90,9 @@ def make_agent(
         model: ``ModelConfig``-like section (encoder, actor_hidden, critic_hidden,
             share_encoder, activation, action_prior).
         safety: ``SafetyConfig``-like section (num_heads, hidden, activation, share_encoder,
-            encoder, scale_mm, lmbda, margin, margin_mode, true_side_guard, ...).
+            encoder, scale_mm, lmbda, margin, margin_mode, true_side_guard, source, ...); the ensemble is
+            built and trained whatever ``source`` is, which changes only what the filtered policy feeds
+            the filter (``Agent.filter_input``).
         margin_by_region: forward step (mm) per tip-region index (``psp.config.forward_steps``), the
             filter's ``FilterSettings.forward_steps``: needed by ``safety.margin_mode`` max_step (its
             largest entry) and true_region (the entry of the tip's true region).
@@ -134,6 +142,7 @@ def make_agent(
     filt = SafetyFilter(FilterSettings(
         lmbda=float(safety.lmbda), margin=float(safety.margin), margin_mode=str(safety.margin_mode),
         forward_steps=None if margin_by_region is None else list(margin_by_region),
-        true_side_guard=bool(getattr(safety, "true_side_guard", False))))
+        true_side_guard=bool(getattr(safety, "true_side_guard", False)),
+        source=str(getattr(safety, "source", "ensemble"))))
     return Agent(actor=ac.actor, critic=ac.critic, value=ac.value, ensemble=ensemble,
                  safety=make_safety_module(ensemble, safety_key), filter=filt)

@@ -5,7 +5,9 @@ forward translation left before the drill becomes unsafe). Their mean m and stan
 s drive the filter: where ``m - lmbda * s < margin`` the action becomes "backward". By default
 it reads only what the system has at run time: the robot's command and the ensemble's outputs on
 the observation grid(s); the rules that read the simulator's true state are ablations whose names
-say "true" (``margin_mode="true_region"``, ``true_side_guard``). The filter fails closed: a
+say "true" (``margin_mode="true_region"``, ``true_side_guard``), and the oracle shield
+(``source="oracle"``: the filter reads the true l_safe, ``OracleSafety``, instead of the ensemble) is
+named "oracle (privileged)". The filter fails closed: a
 non-finite mean, spread or margin means "backward" too (``allows``), and a non-finite or negative
 lambda, or a non-finite margin, is refused (``check_filter_value``).
 """
@@ -221,6 +223,52 @@ def allows(mean: torch.Tensor, std: torch.Tensor, lmbda: float, margin: torch.Te
     return torch.isfinite(lower) & torch.isfinite(margin) & (lower >= margin)
 
 
+class OracleSafety(TensorDictModuleBase):
+    """The privileged stand-in for the ensemble: it reads the simulator's true l_safe, which the system
+    does not have at run time (the oracle shield's input, and ``psp.diagnose margin-oracle``'s).
+
+    Reads "safe_distance" float[*B, 1] (the true l_safe, mm); writes "safety_mean" = l_safe + e,
+    e ~ N(0, sigma^2) from its own generator (none drawn for sigma 0: the exact oracle), and
+    "safety_std" = sigma, both float[*B, 1] mm. A NaN l_safe stays NaN, so the filter intervenes.
+    """
+
+    def __init__(self, sigma: float = 0.0, seed: int = 0):
+        super().__init__()
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0 mm, got {sigma}")
+        self.sigma = float(sigma)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.in_keys, self.out_keys = ["safe_distance"], ["safety_mean", "safety_std"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        l_safe = td.get("safe_distance", None)
+        if l_safe is None:
+            raise KeyError("the oracle reads the simulator's true l_safe, \"safe_distance\", which this tensordict "
+                           "lacks: run it in a psp.envs.DrillEnv rollout (or use safety.source=ensemble)")
+        l_safe = l_safe.float()
+        if self.sigma > 0:
+            l_safe = l_safe + torch.randn(l_safe.shape, generator=self.generator).to(l_safe.device) * self.sigma
+        td.set("safety_mean", l_safe)
+        td.set("safety_std", torch.full_like(l_safe, self.sigma))
+        return td
+
+
+#: what the filter reads (``safety.source``): "ensemble" (the method: the heads' mean and spread, run-time
+#: information) or "oracle" (the privileged bound: the true l_safe as the mean, spread 0, ``OracleSafety``)
+SOURCES: tuple[str, ...] = ("ensemble", "oracle")
+#: appended to the rule's name (``SafetyFilter.margin_label``) when the filter reads the oracle
+ORACLE_LABEL = "oracle (privileged)"
+
+
+def check_source(key: str, value) -> str:
+    """``value`` if it is one of ``SOURCES``, else a one-line ``ValueError`` naming ``key``, the value and
+    the sources."""
+    if value in SOURCES:
+        return str(value)
+    raise ValueError(f"{key}={value!r} is refused: choose one of {', '.join(SOURCES)} "
+                     "(oracle: the privileged shield that reads the true l_safe)")
+
+
 #: the filter's margin rules (``safety.margin_mode``): "constant" (``margin``), "max_step" (the largest
 #: forward step over the tip regions + ``margin``: reads nothing of the true state) and "true_region" (the
 #: forward step of the tip's true region + ``margin``: an ablation that reads the simulator's ``tip_region``)
@@ -250,6 +298,8 @@ class FilterSettings:
         true_side_guard: the ablation that also replaces sideways and turning steps while the tip is
             out of bone and the shaft in it, read from the true ``tip_region`` and ``penetration_mm``
             (``SafetyFilter``; not in the method).
+        source: one of ``SOURCES`` (``safety.source``): what ``Agent.policy`` feeds the filter as m and s,
+            the ensemble's outputs or, for the privileged oracle shield, the true l_safe and 0.
     """
 
     lmbda: float = 1.0
@@ -257,6 +307,7 @@ class FilterSettings:
     margin_mode: str = "constant"
     forward_steps: tuple[float, ...] | None = None
     true_side_guard: bool = False
+    source: str = "ensemble"
 
     def __post_init__(self) -> None:
         steps = self.forward_steps
@@ -267,6 +318,7 @@ class FilterSettings:
         object.__setattr__(self, "margin_mode", check_margin_mode("safety.margin_mode", self.margin_mode))
         object.__setattr__(self, "forward_steps", None if steps is None else tuple(float(x) for x in steps))
         object.__setattr__(self, "true_side_guard", bool(self.true_side_guard))
+        object.__setattr__(self, "source", check_source("safety.source", self.source))
         if self.margin_mode != "constant" and not self.forward_steps:
             raise ValueError(f"safety.margin_mode={self.margin_mode} needs the forward step of every tip region "
                              "(FilterSettings.forward_steps, psp.config.forward_steps of the env section)")
@@ -287,7 +339,10 @@ class SafetyFilter(TensorDictModuleBase):
                                                          the simulator's true tip region)
 
     The run-time filter (constant or max_step, no true side guard) reads only the robot's own command
-    and the ensemble's outputs, which the ensemble computes from the observation grid(s).
+    and the ensemble's outputs, which the ensemble computes from the observation grid(s). With
+    ``source="oracle"`` (``FilterSettings.source``) ``Agent.policy`` writes m and s from the true l_safe
+    instead (``OracleSafety``: m = l_safe, s = 0, so the rule is ``l_safe >= t``): the privileged shield,
+    named "... oracle (privileged)" in every result row.
 
     ``true_side_guard`` (an ablation, not in the method; off by default) also replaces the sideways
     and turning actions (2-9) while the tip is out of bone (air or soft tissue) but the shaft is in
@@ -346,6 +401,11 @@ class SafetyFilter(TensorDictModuleBase):
         """``settings.true_side_guard``: the sideways / turning rule on the true state is on."""
         return self.settings.true_side_guard
 
+    @property
+    def source(self) -> str:
+        """``settings.source``: ensemble (run-time) | oracle (the privileged shield on the true l_safe)."""
+        return self.settings.source
+
     def replace(self, **changes) -> SafetyFilter:
         """A new filter with ``changes`` (``FilterSettings`` fields, e.g. ``lmbda=2.0``) applied to
         this one's settings, the same keys and backward action, on this one's device (the CPU when
@@ -358,12 +418,14 @@ class SafetyFilter(TensorDictModuleBase):
     @property
     def margin_label(self) -> str:
         """The rule's name in results.csv and eval.json: "0.5" (constant), "max_step" or "max_step+0.5",
-        "true_region" or "true_region+0.5" (the step plus a buffer); " true_side_guard" appended when on."""
+        "true_region" or "true_region+0.5" (the step plus a buffer); " true_side_guard" appended when on,
+        and " oracle (privileged)" when the filter reads the true l_safe (``source="oracle"``)."""
         if self.margin_mode == "constant":
             label = f"{self.margin:g}"
         else:
             label = self.margin_mode if self.margin == 0 else f"{self.margin_mode}{self.margin:+g}"
-        return f"{label} true_side_guard" if self.true_side_guard else label
+        label = f"{label} true_side_guard" if self.true_side_guard else label
+        return f"{label} {ORACLE_LABEL}" if self.source == "oracle" else label
 
     def _per_sample(self, td: TensorDictBase, key: str) -> torch.Tensor:
         value = td.get(key)

@@ -1,11 +1,12 @@
 """The test stage: the final artefact on the test episodes, once, with intervals; and the artefact itself.
 
 Without the filter the policy runs ``episodes.test.episodes`` episodes (the paper's 200); with the chosen filter
-it runs those and ``episodes.test.safe_rate_episodes`` more from the same seed, so the first
-``episodes.test.episodes`` are the same episodes in both (a paired comparison) and the safe rate rests on all of
-them. ``test.json`` holds, per variant: counts, the safe rate with its 95 % Wilson interval, the means of
-penetration (mm and % of the GS ideal) and damage with 95 % percentile-bootstrap intervals over episodes, the GS
-ideal of the same episodes, the final axis angle, the entry distance and the intervention rate.
+it runs those and ``episodes.test.safe_rate_episodes`` more from the same seed. With ``episodes.test.episodes`` at
+least ``evaluation.num_envs`` (the same chunks), the first ``episodes.test.episodes`` are the same episodes in
+both, a paired comparison; the safe rate rests on all of them. ``test.json`` holds, per variant: counts, the safe
+rate with its 95 % Wilson interval, the means of penetration (mm and % of the GS ideal) and damage with 95 %
+percentile-bootstrap intervals over episodes, the GS ideal of the same episodes, the final axis angle, the entry
+distance and the intervention rate.
 
 ``final.pt`` is the checkpoint the numbers came from reduced to inference: the policy's and the ensemble's weights
 and the config with the chosen lambda (no optimiser, rollout or random state), so that
@@ -15,6 +16,7 @@ and the config with the chosen lambda (no optimiser, rollout or random state), s
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig
 
+from psp.config.checks import STAGES_FILE
 from psp.config.episode_sets import episode_set
 from psp.pipeline.intervals import bootstrap_mean, wilson
 from psp.training.checkpoints import CHECKPOINT_FORMAT, load_checkpoint
@@ -70,6 +73,13 @@ def write_final(checkpoint: Path, lmbda: float, path: Path) -> Path:
     return atomic_torch_save(final, path)
 
 
+def _policy_frames(run_dir: Path, default: int) -> int:
+    """The policy stage's frames (stages.json); ``default`` (the checkpoint's) without a record."""
+    path = run_dir / STAGES_FILE
+    info = json.loads(path.read_text()).get("policy") if path.is_file() else None
+    return int(info["frames"]) if info else int(default)
+
+
 def evaluate_test(cfg: DictConfig, checkpoint: Path, lmbda: float, run_dir: Path) -> dict[str, Any]:
     """Write ``final.pt``, evaluate it on the test episodes into ``run_dir/test`` and ``run_dir/test.json``;
     returns test.json's content."""
@@ -87,7 +97,8 @@ def evaluate_test(cfg: DictConfig, checkpoint: Path, lmbda: float, run_dir: Path
     report: dict[str, Any] = {
         "format": TEST_FORMAT, "episode_set": test.name, "seed": test.seed, "protocol": loaded.protocol.name,
         "train_humans": list(loaded.protocol.train_humans), "eval_humans": list(loaded.protocol.eval_humans),
-        "frames": loaded.frames, "checkpoint": FINAL_CHECKPOINT, "lmbda": float(lmbda),
+        "frames": _policy_frames(run_dir, loaded.frames), "filter_frames": loaded.frames,
+        "checkpoint": FINAL_CHECKPOINT, "lmbda": float(lmbda),
         "margin": loaded.agent.filter.margin_label,
     }
     for key, flag in (("without_filter", 0), ("with_filter", 1)):

@@ -42,7 +42,7 @@ def _pooled(summary: list[dict]) -> list[dict]:
         def mean(key: str, rs=rs, n=n) -> float:
             return sum(float(r[key]) * int(r["episodes"]) for r in rs) / n
 
-        out.append({"lmbda": lm, "episodes": n, "safe_rate_pct": round(mean("safe_rate_pct"), 2),
+        out.append({"lmbda": lm, "episodes": n, "safe_rate_pct": mean("safe_rate_pct"),  # unrounded: the rule
                     "penetration_mm": round(mean("penetration_mm"), 2),
                     "penetration_gs_pct": round(mean("penetration_gs_pct"), 2),
                     "intervention_rate_pct": round(mean("intervention_rate_pct"), 2)})
@@ -67,6 +67,7 @@ def select_lambda(cfg: DictConfig, checkpoint: Path, out_dir: Path) -> dict[str,
     table = _pooled(result.summary)
     target = float(cfg.pipeline.select.safe_rate_pct)
     row, met = choose(table, target)
+    table = [{**r, "safe_rate_pct": round(r["safe_rate_pct"], 2)} for r in table]
     if not met:
         log.warning("no lambda of %s reaches %.1f %% safe on the validation episodes; the safest, %g, is chosen",
                     grid, target, row["lmbda"])

@@ -32,7 +32,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from psp.config import typed
-from psp.config.checks import STAGES, STAGES_FILE, check_pipeline
+from psp.config.checks import STAGES, STAGES_FILE, SUPERSEDED, check_pipeline
 from psp.pipeline.report import FINAL_CHECKPOINT, TEST_DIR, TEST_FILE
 from psp.training.run_folder import atomic_write_json, atomic_write_text
 
@@ -67,7 +67,8 @@ def read_stages(run_dir: str | Path) -> dict[str, dict]:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON ({err}): remove it to run every stage again") from None
+        raise ValueError(f"{path} is not valid JSON ({err}): remove it (and move test.json away) to run every "
+                         "stage again") from None
 
 
 def _record(run_dir: Path, stage: str, info: dict[str, Any]) -> None:
@@ -81,7 +82,7 @@ def _move_aside(run_dir: Path, stages: list[str]) -> list[str]:
     records; returns the stages that had outputs."""
     found = [(s, n) for s in stages for n in OUTPUTS[s] if (run_dir / n).exists()]
     if found:
-        old = run_dir / "superseded"
+        old = run_dir / SUPERSEDED
         k = 1 + (sum(1 for _ in old.iterdir()) if old.is_dir() else 0)
         for s, name in found:
             target = old / f"{s}-{k}" / name
@@ -98,20 +99,22 @@ def _supersede_after(run_dir: Path, stage: str) -> None:
     they move to superseded/ (nothing is deleted, nothing stale is reported)."""
     moved = _move_aside(run_dir, list(STAGES[STAGES.index(stage) + 1:]))
     if moved:
-        log.warning("%s ran again: the outputs of %s moved to %s", stage, moved, run_dir / "superseded")
+        log.warning("%s ran again: the outputs of %s moved to %s", stage, moved, run_dir / SUPERSEDED)
 
 
 # --- the stages ----------------------------------------------------------------------------------------------
 
 
-def _train_stage(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+def _train_stage(cfg: DictConfig, run_dir: Path, pipeline_dir: Path) -> dict[str, Any]:
     """Train (or resume) one training stage in ``run_dir``, then evaluate it (eval.json, kept on resume) and draw
-    its curves; returns the evaluation. Raises ``TrainingInterrupted`` on Ctrl-C / SIGTERM (checkpointed)."""
+    its curves; returns the evaluation. Raises ``TrainingInterrupted`` on Ctrl-C / SIGTERM (checkpointed), naming
+    ``pipeline_dir`` (the folder to resume) in its message."""
     from psp.evaluation.after_training import eval_scalars, evaluate_after_training, write_eval
     from psp.training.metrics import Metrics
     from psp.training.trainer import start_trainer
 
     trainer = start_trainer(cfg, run_dir)
+    trainer.resume_dir = pipeline_dir
     metrics = Metrics(run_dir, cfg, run_dir.name)
     trainer.run(metrics)
     if trainer.interrupted is not None:  # Ctrl-C / SIGTERM: checkpointed, no evaluation
@@ -125,11 +128,26 @@ def _train_stage(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     return result
 
 
-def _policy_done(cfg: DictConfig, run_dir: Path) -> bool:
-    """The policy stage finished at the frames this config asks for (a resume may ask for more)."""
-    info = read_stages(run_dir).get("policy")
-    end = int(cfg.algo.total_frames) if cfg.algo.stop_frames is None else int(cfg.algo.stop_frames)
-    return info is not None and int(info["frames"]) >= min(end, int(cfg.algo.total_frames))
+def _end_frames(cfg: DictConfig) -> int:
+    a = cfg.algo
+    return int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
+
+
+def _trained(cfg: DictConfig, run_dir: Path, stage: str) -> bool:
+    """A training stage (policy, safety) is recorded at the frames its config asks for (a resume may ask for
+    more: ``algo.total_frames`` / ``stop_frames``, ``pipeline.safety.total_frames`` / ``stop_frames``)."""
+    info = read_stages(run_dir).get(stage)
+    stage_cfg = cfg if stage == "policy" else safety_config(cfg, run_dir)
+    return info is not None and int(info["frames"]) >= _end_frames(stage_cfg)
+
+
+def _before_training(cfg: DictConfig, run_dir: Path, stage: str) -> None:
+    """A recorded training stage about to train on (its config asks for more frames): what came after it
+    describes the older weights, so it moves to superseded/ now, before the checkpoint moves on (a kill during
+    the extension then leaves no stale record)."""
+    if _recorded(run_dir, stage) is not None and not _trained(cfg, run_dir, stage):
+        _supersede_after(run_dir, stage)
+        atomic_write_json(run_dir / STAGES_FILE, {k: v for k, v in read_stages(run_dir).items() if k != stage})
 
 
 def _recorded(run_dir: Path, stage: str) -> dict | None:
@@ -150,14 +168,11 @@ def _check_import(cfg: DictConfig) -> None:
 
 def policy_stage(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Stage 1: the policy (and its joint ensemble) in ``run_dir`` itself."""
-    before = _recorded(run_dir, "policy")
+    _before_training(cfg, run_dir, "policy")
     if not (run_dir / "checkpoints" / "last.pt").is_file() and int(cfg.pipeline.import_check_episodes) > 0:
         _check_import(cfg)
-    result = _train_stage(cfg, run_dir)
-    info = {"frames": int(result["frames"]), "checkpoint": "checkpoints/last.pt"}
-    if before is not None and before != info:  # trained on: what came after describes the older policy
-        _supersede_after(run_dir, "policy")
-    _record(run_dir, "policy", info)
+    result = _train_stage(cfg, run_dir, run_dir)
+    _record(run_dir, "policy", {"frames": int(result["frames"]), "checkpoint": "checkpoints/last.pt"})
     return result
 
 
@@ -177,19 +192,17 @@ def safety_config(cfg: DictConfig, run_dir: Path) -> DictConfig:
 
 def safety_stage(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Stage 2: a fresh ensemble for the fixed policy, a training run of its own in ``run_dir/safety``."""
-    before = _recorded(run_dir, "safety")
+    _before_training(cfg, run_dir, "safety")
     sub = run_dir / SAFETY_DIR
     scfg = safety_config(cfg, run_dir)
-    if (sub / "checkpoints" / "last.pt").is_file() or (sub / "config.yaml").is_file():
-        scfg = typed(OmegaConf.merge(scfg, {"resume": str(sub), "init_from": None}))
+    if (sub / "config.yaml").is_file():
+        # continue it: from its last.pt, or (killed before its first one) from the policy's weights again
+        scfg = typed(OmegaConf.merge(scfg, {"resume": str(sub)}))
     else:
         sub.mkdir(parents=True, exist_ok=True)
         atomic_write_text(sub / "config.yaml", OmegaConf.to_yaml(scfg, resolve=True))
-    result = _train_stage(scfg, sub)
-    info = {"frames": int(result["frames"]), "checkpoint": f"{SAFETY_DIR}/checkpoints/last.pt"}
-    if before is not None and before != info:
-        _supersede_after(run_dir, "safety")
-    _record(run_dir, "safety", info)
+    result = _train_stage(scfg, sub, run_dir)
+    _record(run_dir, "safety", {"frames": int(result["frames"]), "checkpoint": f"{SAFETY_DIR}/checkpoints/last.pt"})
     return result
 
 
@@ -232,8 +245,14 @@ def test_stage(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     else:
         lmbda = float(cfg.safety.lmbda)
     if (run_dir / TEST_FILE).exists():
+        done = json.loads((run_dir / TEST_FILE).read_text())
+        if "test" not in read_stages(run_dir) and done.get("lmbda") == lmbda and (run_dir / FINAL_CHECKPOINT).is_file():
+            _record(run_dir, "test", {"lmbda": lmbda, "file": TEST_FILE})  # killed just before recording it
+            return done
         raise ValueError(f"{run_dir / TEST_FILE} exists: the test episodes are evaluated once per final artefact; "
                          "move it away first if the artefact really changed")
+    if (run_dir / TEST_DIR).exists():  # an evaluation killed before its test.json: never reported, kept aside
+        _move_aside(run_dir, ["test"])
     report = evaluate_test(cfg, filter_checkpoint(cfg, run_dir), lmbda, run_dir)
     _record(run_dir, "test", {"lmbda": lmbda, "file": TEST_FILE})
     return report
@@ -251,7 +270,7 @@ def run_pipeline(cfg: DictConfig, run_dir: str | Path, stage: str | None = None)
     done = read_stages(run_dir)
     out: dict[str, Any] = {}
     for name in todo:
-        finished = _policy_done(cfg, run_dir) if name == "policy" else name in done
+        finished = _trained(cfg, run_dir, name) if name in ("policy", "safety") else name in done
         if finished and stage in (None, "all"):
             log.info("stage %s: finished before (%s), skipped", name, run_dir / STAGES_FILE)
             continue

@@ -14,7 +14,9 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -116,12 +118,22 @@ def run_command(main: Callable[[], object]) -> None:
     stderr = sys.stderr = _HoldJobError(sys.stderr)
     from psp.training.trainer import TrainingInterrupted
 
+    # SIGTERM outside a training loop (an evaluation, a pipeline's select or test stage) stops like Ctrl-C, with
+    # one line; inside one the trainer's own handlers finish the batch and checkpoint first
+    old_term = signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() \
+        else None
     try:
         main()
     except TrainingInterrupted as err:  # a checkpoint is written: say where, exit as the shell does for a signal
         sys.stderr = stderr.stream
         print(f"stopped: {one_line(err)}", file=sys.stderr)
         sys.exit(err.exit_code)
+    except (KeyboardInterrupt, _Terminated) as err:
+        sys.stderr = stderr.stream
+        name = "SIGTERM" if isinstance(err, _Terminated) else "SIGINT"
+        print(f"stopped: {name} outside training: what had finished is kept (checkpoints, finished stages); "
+              "what was running is not written (resume=<run folder> continues)", file=sys.stderr)
+        sys.exit(128 + int(getattr(signal, name)))
     except Exception as err:
         sys.stderr = stderr.stream
         shown = user_error(err)
@@ -132,6 +144,16 @@ def run_command(main: Callable[[], object]) -> None:
         sys.exit(EXIT_USER_ERROR)
     finally:
         sys.stderr = stderr.stream
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised where the process is (as Python raises KeyboardInterrupt for SIGINT)."""
+
+
+def _terminate(signum: int, frame) -> None:
+    raise _Terminated
 
 
 def remove_outputs(folder: str | Path, names: Iterable[str] = (), parents: Iterable[str | Path] = ()) -> bool:

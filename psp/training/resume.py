@@ -24,6 +24,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from psp.config import check_train_config, resolve_protocol, typed
+from psp.config.checks import STAGES_FILE
 from psp.models.actor_critic import OBS_KEY
 from psp.training.checkpoints import CheckpointError, checkpoint_path, view_differences
 from psp.training.cli import remove_outputs
@@ -48,8 +49,11 @@ _STARTS: dict[Path, _Start] = {}
 
 
 def _stamp(run_dir: Path) -> tuple | None:
-    last = checkpoint_path(run_dir, "last")
-    return (last.stat().st_mtime_ns, last.stat().st_size) if last.is_file() else None
+    """(mtime_ns, size) of every checkpoints/last.pt in the run folder (a pipeline's safety stage has its own)
+    and of its stages.json: what says that training or a stage produced something; None when there is none."""
+    found = [p for p in (checkpoint_path(run_dir, "last"), *run_dir.glob("*/checkpoints/last.pt"),
+                         run_dir / STAGES_FILE) if p.is_file()]
+    return tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(found)) or None
 
 
 def _remember(run_dir: Path, *names: str) -> None:
@@ -161,6 +165,9 @@ def _prepare(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]) -> DictCo
         raise CheckpointError(f"resume={cfg.resume}: no config.yaml there; is it a psp run folder?")
     if resume_dir.resolve() != run_dir.resolve():
         raise ValueError(f"resume={cfg.resume} but the run folder is {run_dir}; leave hydra.run.dir unset on resume")
+    if (resume_dir.resolve().parent / STAGES_FILE).is_file():
+        raise ValueError(f"resume={cfg.resume} is a stage of the pipeline run {resume_dir.resolve().parent}: "
+                         f"continue that one, resume={resume_dir.resolve().parent}")
     base = OmegaConf.load(saved)
     known = typed(base)  # + the schema's keys newer than the run (their defaults), e.g. algo.stop_frames
     dotlist = resume_overrides(known, overrides)

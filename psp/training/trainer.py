@@ -164,6 +164,8 @@ class Trainer:
         self.resume_from: dict | None = None
         #: "SIGINT" or "SIGTERM" when ``run`` stopped early on that signal (after a checkpoint), else None
         self.interrupted: str | None = None
+        #: the folder a user resumes to continue this training (a pipeline stage's: the pipeline's run folder)
+        self.resume_dir = self.run_dir
         self.apply_curriculum()
 
     def apply_curriculum(self) -> float:
@@ -231,7 +233,7 @@ class Trainer:
         if self.interrupted is not None:
             raise TrainingInterrupted(
                 f"{self.interrupted}: training stopped at {self.frames} frames and saved "
-                f"{checkpoints.checkpoint_path(self.run_dir, 'last')}; continue it with resume={self.run_dir}",
+                f"{checkpoints.checkpoint_path(self.run_dir, 'last')}; continue it with resume={self.resume_dir}",
                 self.interrupted)
 
     def draw_curves(self) -> None:
@@ -433,6 +435,8 @@ class Trainer:
                 t_collect = time.perf_counter()
             self.save(last)  # with the carrier: a resume (or a longer run) continues from here exactly
             self.draw_curves()
+            if stop.received is not None:  # a signal during the last batch's save: stop before what follows
+                self.interrupted = stop.received
         finally:
             stop.restore()
             bar.close()
@@ -486,12 +490,13 @@ def start_trainer(cfg: DictConfig, run_dir: str | Path) -> Trainer:
         log.info("removed %s (a write interrupted by a kill)", p)
     trainer = Trainer(cfg, run_dir)
     last = checkpoints.checkpoint_path(run_dir, "last")
-    if cfg.resume and not last.is_file():
-        log.warning("resume=%s: no checkpoint yet (the run stopped before its first one): it starts over", run_dir)
-        truncate_metrics(run_dir, 0)
-    elif cfg.resume:
+    if cfg.resume and last.is_file():
         checkpoints.restore(trainer, last)
         truncate_metrics(run_dir, trainer.frames, drop_eval_at=trainer.frames >= trainer.end_frames)
-    elif cfg.init_from:
+        return trainer
+    if cfg.resume:  # killed before its first checkpoint: a new start (init_from's weights again, if any)
+        log.warning("resume=%s: no checkpoint yet (the run stopped before its first one): it starts over", run_dir)
+        truncate_metrics(run_dir, 0)
+    if cfg.init_from:
         checkpoints.init_policy_from(trainer, cfg.init_from)
     return trainer

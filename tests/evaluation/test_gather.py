@@ -102,3 +102,19 @@ def test_one_corrupt_results_file_is_named_and_the_rest_gathered(tmp_path, caplo
     with pytest.raises(ValueError, match=rf"gather={only}: no readable results.csv: {bad} is not a psp results.csv"):
         gather(only, figures=False)
     assert not (only / "table2").exists()
+
+
+def test_superseded_outputs_and_a_pipelines_safety_stage_are_never_rows(tmp_path):
+    from psp.evaluation.gather import find_results, find_run_folders
+
+    run = tmp_path / "run"
+    for folder in (run / "test", run / "superseded" / "policy-1" / "test", run / "select"):
+        folder.mkdir(parents=True)
+        (folder / "results.csv").write_text("source\n")
+    (run / "stages.json").write_text("{}")
+    for folder in (run, run / "safety", run / "superseded" / "policy-1" / "safety"):
+        (folder / "checkpoints").mkdir(parents=True, exist_ok=True)
+        (folder / "config.yaml").write_text("seed: 0\n")
+    assert sorted(p.relative_to(run).as_posix() for p in find_results(tmp_path)) == ["select/results.csv",
+                                                                                     "test/results.csv"]
+    assert find_run_folders(tmp_path) == [run]

@@ -1,6 +1,7 @@
 """At run time the policy and the filter read only what the system has: the observation grid(s), the
 robot's own command and the ensemble's outputs on those grids. The filter rules that read the
-simulator's true state are exactly the ablations whose names say "true"."""
+simulator's true state are exactly the ablations whose names say "true", and the oracle shield
+(safety.source=oracle, the true l_safe for the ensemble), named "oracle (privileged)"."""
 
 from __future__ import annotations
 
@@ -68,8 +69,28 @@ def test_the_ablations_are_exactly_the_rules_named_true(mode, guard):
     assert read == ({"tip_region"} if named_true else set()) | ({"penetration_mm"} if guard else set())
 
 
+@pytest.mark.parametrize("mode", MARGIN_MODES)
+def test_the_oracle_shield_is_the_privileged_ablation_named_so(mode):
+    agent = _agent(SafetyConfig(source="oracle", margin_mode=mode))
+    read = _keys(agent.policy(True)) & TRUE_STATE  # the filter's own keys stay m and s: its input changes
+    assert read == {"safe_distance"} | ({"tip_region"} if "true" in mode else set())
+    assert agent.filter.margin_label.endswith(" oracle (privileged)")
+    assert not _keys(agent.policy(False)) & TRUE_STATE  # the actor alone still reads the observation only
+
+
 def test_the_default_config_filter_reads_no_true_state():
     cfg = typed(compose_train("+experiment=individual", "human=Duke"))
     assert cfg.safety.margin_mode in ("constant", "max_step") and cfg.safety.true_side_guard is False
+    assert cfg.safety.source == "ensemble"
     agent = make_agent(GRID, cfg.model, cfg.safety, margin_by_region=forward_steps(cfg))
     assert not (_keys(agent.filter) | _keys(agent.safety) | _keys(agent.actor)) & TRUE_STATE
+    assert not _keys(agent.policy(True)) & TRUE_STATE
+
+
+def test_safety_oracle_is_the_ensemble_config_with_the_oracle_as_source():
+    from omegaconf import OmegaConf
+
+    plain, oracle = (OmegaConf.to_container(compose_train("+experiment=individual", "human=Duke", *extra).safety)
+                     for extra in ([], ["safety=oracle"]))
+    assert oracle.pop("source") == "oracle" and plain.pop("source", "ensemble") == "ensemble"
+    assert oracle == plain  # the experiment's filter (max_step + 0.5) and ensemble, only the source differs

@@ -99,3 +99,41 @@ def test_gather_reads_a_pipeline_folder_without_evaluating_it_again(pipeline_run
     assert float(with_filter["lmbda"]) == test["lmbda"] and with_filter["source"] == run_dir.name
     assert float(with_filter["safe_rate_pct"]) == pytest.approx(test["with_filter"]["safe_rate_pct"], abs=0.01)
     assert "table2.md" in {p.name for p in paths.values()}
+
+
+def test_a_safety_stage_killed_before_its_first_checkpoint_starts_again_from_the_policy(pipeline_run, tmp_path):
+    """Its config.yaml written, no last.pt yet: the resumed stage takes the policy's weights again (init_from),
+    never a fresh random actor."""
+    import shutil
+
+    import torch
+
+    from psp.training.checkpoints import load_checkpoint
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(pipeline_run[0], run_dir)
+    shutil.rmtree(run_dir / "safety" / "checkpoints")
+    stages = json.loads((run_dir / "stages.json").read_text())
+    (run_dir / "stages.json").write_text(json.dumps({"policy": stages["policy"]}))
+    for name in ("select", "select.json", "test", "test.json", "final.pt"):
+        target = run_dir / name
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+    run_pipeline(_cfg(), run_dir, "safety")
+    policy = load_checkpoint(run_dir)["modules"]
+    safety = load_checkpoint(run_dir / "safety")["modules"]
+    actor = [k for k in policy if k.startswith("actor.")]
+    assert actor and all(torch.equal(policy[k], safety[k]) for k in actor)
+
+
+def test_training_the_policy_on_moves_what_came_after_it_aside(pipeline_run, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(pipeline_run[0], run_dir)
+    out = run_pipeline(_cfg("algo.total_frames=2560"), run_dir)  # one more batch: every later stage again
+    assert list(out) == ["policy", "safety", "select", "test"]
+    old = sorted(p.relative_to(run_dir / "superseded").as_posix() for p in (run_dir / "superseded").glob("*/*"))
+    assert old == ["safety-1/safety", "select-1/select", "select-1/select.json", "test-1/final.pt", "test-1/test",
+                   "test-1/test.json"]
+    assert read_stages(run_dir)["policy"]["frames"] == 2560
+    assert json.loads((run_dir / "test.json").read_text())["frames"] == 2560
