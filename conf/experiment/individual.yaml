@@ -47,9 +47,10 @@ pipeline:
   stages: [policy, safety, select, test]
   safety:
     # a fresh ensemble for the fixed policy, from the method's start poses; its schedule runs over
-    # 2 M frames and collection stops at 1.27 M: run longer, the ensemble grew less cautious (99.9 % at 2.06 M)
+    # 2 M frames and collection stops at 1.27 M (199 batches): run longer, the ensemble grew less
+    # cautious (99.9 % at 2.06 M)
     total_frames: 2000000
-    stop_frames: 1270000
+    stop_frames: 1273600
     overrides:
       algo:
         start_align: 0.0
