@@ -28,29 +28,27 @@ FLOAT = 4
 def layer_elements(grid: Sequence[int], in_channels: int, channels: Sequence[int], kernels: Sequence[int],
                    strides: Sequence[int], paddings: Sequence[int]) -> list[int]:
     """Elements per sample of the conv stack's input and of each layer's output, [input, layer 1, ...]."""
+    from psp.models.encoder import conv_output_size
+
     size = [int(n) for n in grid]
     out = [in_channels * math.prod(size)]
     for c, k, s, p in zip(channels, kernels, strides, paddings, strict=True):
-        size = [(n + 2 * p - k) // s + 1 for n in size]
+        size = conv_output_size(size, int(k), int(s), int(p))
         out.append(int(c) * math.prod(size))
     return out
-
-
-def _per_layer(value, n: int) -> list[int]:
-    return [int(v) for v in value] if isinstance(value, Sequence) else [int(value)] * n
 
 
 def train_bytes(cfg) -> dict[str, float]:
     """{"base", "batch", "gae", "update", "total"} bytes of one training batch of ``cfg`` (a composed TrainConfig:
     env.obs_shape, model.encoder, algo.frames_per_batch, algo.minibatch_size)."""
-    from psp.models.encoder import NUM_CELL_VALUES
+    from psp.models.encoder import input_channels, per_layer
 
     enc = cfg.model.encoder
     n = len(enc.channels)
-    in_channels = {"onehot": NUM_CELL_VALUES - 1, "counts": NUM_CELL_VALUES - 1, "value": 1}.get(
-        str(enc.encoding), int(enc.embedding_dim))
-    acts = layer_elements(cfg.env.obs_shape, in_channels, list(enc.channels), _per_layer(enc.kernel_sizes, n),
-                          _per_layer(enc.strides, n), _per_layer(enc.paddings, n))
+    layers = [per_layer(v if isinstance(v, int) else list(v), n, name) for v, name in
+              ((enc.kernel_sizes, "kernel_sizes"), (enc.strides, "strides"), (enc.paddings, "paddings"))]
+    acts = layer_elements(cfg.env.obs_shape, input_channels(str(enc.encoding), int(enc.embedding_dim)),
+                          list(enc.channels), *layers)
     frames, mb = int(cfg.algo.frames_per_batch), int(cfg.algo.minibatch_size)
     cells = math.prod(int(c) for c in cfg.env.obs_shape)
     est = {"base": BASE_BYTES, "batch": 2.0 * frames * cells,

@@ -353,8 +353,8 @@ class DrillEnv(EnvBase):
         """What continues this env exactly: {"state": {field: tensor} of the drills' ``SimState`` (CPU copies;
         None before the first reset), "generator": the generator's state (uint8 tensor)}. With ``restore`` a
         resumed training run draws the same starts, noise and motion as one that never stopped."""
-        state = None if self._state is None else {n: getattr(self._state, n).detach().cpu().clone()
-                                                   for n in tensor_fields()}
+        copy = None if self._state is None else self._state.to("cpu").clone()
+        state = None if copy is None else {n: getattr(copy, n) for n in tensor_fields()}
         return {"state": state, "generator": self._generator.get_state()}
 
     def restore(self, snapshot: dict[str, Any]) -> None:

@@ -55,7 +55,7 @@ MEASURES: dict[str, int | None] = {
 FILTER_KEYS: tuple[str, ...] = ("lmbda", "margin", "true_side_guard")
 
 
-def _rounded(value: float, decimals: int | None) -> float | int | None:
+def rounded(value: float, decimals: int | None) -> float | int | None:
     """``value`` as an int (decimals None) or rounded to ``decimals``; None where it is not finite."""
     if decimals is None:
         return int(value)
@@ -108,7 +108,7 @@ def summarize_run(traj: Trajectories, chunk: int, gs: torch.Tensor | None, filte
         rates = [int(traj.interventions[k:k + chunk].sum()) / int(traj.steps[k:k + chunk].sum())
                  for k in range(0, len(traj), chunk)]
         raw["intervention_rate_pct"] = 100.0 * float(torch.tensor(rates).mean())
-    return {k: _rounded(raw[k], d) for k, d in MEASURES.items()}
+    return {k: rounded(raw[k], d) for k, d in MEASURES.items()}
 
 
 def evaluate_after_training(cfg: DictConfig, agent, protocol: Protocol, frames: int, env=None) -> dict[str, Any]:

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from psp.training.run_folder import LOCK_NAME, FolderBusy, atomic_replace, atomic_write_text
+from psp.training.run_folder import FolderBusy, atomic_replace, atomic_write_text, is_bookkeeping
 
 STAGING_MARK = ".partial-"  # <parent>/.<name>.partial-<hex>: an evaluation being written (gather skips it)
 NEW_FOLDER_HINT = "evaluate into a new folder (leave hydra.run.dir unset, or give another hydra.run.dir=...)"
@@ -28,16 +28,11 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
 write_text = atomic_write_text  # write utf-8 text to a path atomically; returns the path
 
 
-def _is_bookkeeping(name: str) -> bool:
-    """What a folder may hold before its results: Hydra's .hydra/ and log, the owner's .lock."""
-    return name in (".hydra", LOCK_NAME) or name.endswith(".log")
-
-
 def check_free(folder: str | Path) -> None:
     """``FolderBusy`` (one line: the folder, what it holds, what to do) when ``folder`` already holds results
     (anything but Hydra's .hydra/ and log, and .lock)."""
     folder = Path(folder)
-    found = sorted(p.name for p in folder.iterdir() if not _is_bookkeeping(p.name)) if folder.is_dir() else []
+    found = sorted(p.name for p in folder.iterdir() if not is_bookkeeping(p.name)) if folder.is_dir() else []
     if found:
         shown = ", ".join(found[:4]) + (", ..." if len(found) > 4 else "")
         raise FolderBusy(f"evaluation folder {folder} already holds results ({shown}): {NEW_FOLDER_HINT}")

@@ -40,7 +40,22 @@ def _count_channels(v: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([(v == 1).float(), (v.float() - 1.0).clamp_(min=0.0)], dim=dim)  # 0, 1 -> 0 points
 
 
-def _per_layer(value: int | Sequence[int], n: int, name: str) -> list[int]:
+def conv_output_size(size: Sequence[int], kernel: int, stride: int, padding: int) -> list[int]:
+    """Cells per axis after one Conv3d: (n + 2 p - k) // s + 1."""
+    return [(int(n) + 2 * padding - kernel) // stride + 1 for n in size]
+
+
+def input_channels(encoding: str, embedding_dim: int) -> int:
+    """Input channels of the conv stack for an ``encoding`` (``GridEncoder``): 2 for onehot / counts (the
+    drill's and the surface's), 1 for value, ``embedding_dim`` for embedding."""
+    if encoding in ("onehot", "counts"):
+        return NUM_CELL_VALUES - 1
+    if encoding == "value":
+        return 1
+    return int(embedding_dim)
+
+
+def per_layer(value: int | Sequence[int], n: int, name: str) -> list[int]:
     """Broadcast one int to ``n`` layers, or check a per-layer list has length ``n``."""
     if isinstance(value, int):
         return [value] * n
@@ -89,9 +104,9 @@ class GridEncoder(nn.Module):
         if len(channels) == 0:
             raise ValueError("channels must list at least one Conv3d layer")
         n = len(channels)
-        kernels = _per_layer(kernel_sizes, n, "kernel_sizes")
-        strides_ = _per_layer(strides, n, "strides")
-        paddings_ = _per_layer(paddings, n, "paddings")
+        kernels = per_layer(kernel_sizes, n, "kernel_sizes")
+        strides_ = per_layer(strides, n, "strides")
+        paddings_ = per_layer(paddings, n, "paddings")
         act = activation_class(activation)
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
@@ -105,7 +120,7 @@ class GridEncoder(nn.Module):
         self.conv = nn.Sequential(*layers)
         size = list(self.grid_shape)
         for k, s, p in zip(kernels, strides_, paddings_, strict=True):
-            size = [(n + 2 * p - k) // s + 1 for n in size]  # Conv3d output size per axis
+            size = conv_output_size(size, k, s, p)
             if min(size) < 1:
                 raise ValueError(
                     f"the conv stack reduces grid {self.grid_shape} to nothing; use fewer layers, "
@@ -122,11 +137,7 @@ class GridEncoder(nn.Module):
         self.patchify = all(k == s and p == 0 for k, s, p in zip(kernels, strides_, paddings_, strict=True))
 
     def _in_channels(self) -> int:
-        if self.encoding in ("onehot", "counts"):
-            return NUM_CELL_VALUES - 1
-        if self.encoding == "value":
-            return 1
-        return self.embedding.embedding_dim
+        return input_channels(self.encoding, 0 if self.embedding is None else self.embedding.embedding_dim)
 
     def channels_of(self, obs: torch.Tensor) -> torch.Tensor:
         """uint8[B, X, Y, Z] -> float32[B, C, X, Y, Z] input channels."""

@@ -260,13 +260,18 @@ SOURCES: tuple[str, ...] = ("ensemble", "oracle")
 ORACLE_LABEL = "oracle (privileged)"
 
 
+def _check_choice(key: str, value, choices: tuple[str, ...], hint: str) -> str:
+    """``value`` if it is one of ``choices``, else a one-line ``ValueError`` naming ``key``, the value, the
+    choices and ``hint``."""
+    if value in choices:
+        return str(value)
+    raise ValueError(f"{key}={value!r} is refused: choose one of {', '.join(choices)} ({hint})")
+
+
 def check_source(key: str, value) -> str:
     """``value`` if it is one of ``SOURCES``, else a one-line ``ValueError`` naming ``key``, the value and
     the sources."""
-    if value in SOURCES:
-        return str(value)
-    raise ValueError(f"{key}={value!r} is refused: choose one of {', '.join(SOURCES)} "
-                     "(oracle: the privileged shield that reads the true l_safe)")
+    return _check_choice(key, value, SOURCES, "oracle: the privileged shield that reads the true l_safe")
 
 
 #: the filter's margin rules (``safety.margin_mode``): "constant" (``margin``), "max_step" (the largest
@@ -278,10 +283,12 @@ MARGIN_MODES: tuple[str, ...] = ("constant", "max_step", "true_region")
 def check_margin_mode(key: str, value) -> str:
     """``value`` if it is one of ``MARGIN_MODES``, else a one-line ``ValueError`` naming ``key``, the value
     and the modes (a saved config's earlier names are translated before, ``psp.config.renamed``)."""
-    if value in MARGIN_MODES:
-        return str(value)
-    raise ValueError(f"{key}={value!r} is refused: choose one of {', '.join(MARGIN_MODES)} "
-                     "(true_region: the ablation that reads the true tip region)")
+    return _check_choice(key, value, MARGIN_MODES, "true_region: the ablation that reads the true tip region")
+
+
+def _setting(name: str, doc: str) -> property:
+    """A read-only property returning ``self.settings.<name>`` (``SafetyFilter``'s view of its settings)."""
+    return property(lambda self: getattr(self.settings, name), doc=f"``settings.{name}``: {doc}.")
 
 
 @dataclass(frozen=True)
@@ -381,30 +388,12 @@ class SafetyFilter(TensorDictModuleBase):
                         + ([penetration_key] if settings.true_side_guard else []))
         self.out_keys = ["action", "action_unfiltered", "filter_intervened"]
 
-    @property
-    def lmbda(self) -> float:
-        """``settings.lmbda``: the weight of the spread s in m - lmbda * s."""
-        return self.settings.lmbda
-
-    @property
-    def margin(self) -> float:
-        """``settings.margin`` (mm): the constant margin, or the buffer on the step margin."""
-        return self.settings.margin
-
-    @property
-    def margin_mode(self) -> str:
-        """``settings.margin_mode``: constant | max_step | true_region."""
-        return self.settings.margin_mode
-
-    @property
-    def true_side_guard(self) -> bool:
-        """``settings.true_side_guard``: the sideways / turning rule on the true state is on."""
-        return self.settings.true_side_guard
-
-    @property
-    def source(self) -> str:
-        """``settings.source``: ensemble (run-time) | oracle (the privileged shield on the true l_safe)."""
-        return self.settings.source
+    # the settings, read through the filter (class-level properties: nn.Module's __getattr__ is not involved)
+    lmbda = _setting("lmbda", "the weight of the spread s in m - lmbda * s")
+    margin = _setting("margin", "mm: the constant margin, or the buffer on the step margin")
+    margin_mode = _setting("margin_mode", "constant | max_step | true_region")
+    true_side_guard = _setting("true_side_guard", "the sideways / turning rule on the true state is on")
+    source = _setting("source", "ensemble (run-time) | oracle (the privileged shield on the true l_safe)")
 
     def replace(self, **changes) -> SafetyFilter:
         """A new filter with ``changes`` (``FilterSettings`` fields, e.g. ``lmbda=2.0``) applied to

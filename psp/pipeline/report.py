@@ -16,16 +16,16 @@ and the config with the chosen lambda (no optimiser, rollout or random state), s
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from omegaconf import DictConfig
 
-from psp.config.checks import STAGES_FILE
 from psp.config.episode_sets import episode_set
+from psp.evaluation.after_training import rounded
 from psp.pipeline.intervals import bootstrap_mean, wilson
 from psp.training.checkpoints import CHECKPOINT_FORMAT, load_checkpoint
 from psp.training.run_folder import atomic_torch_save, atomic_write_json
@@ -36,8 +36,7 @@ TEST_DIR, TEST_FILE, FINAL_CHECKPOINT = "test", "test.json", "final.pt"  # in th
 MEANS = {"penetration_mm": "penetration_mm", "penetration_gs_pct": "penetration_gs_pct", "damage_mm": "damage_mm"}
 
 
-def _r(x: float, nd: int = 2) -> float | None:
-    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+_r2 = partial(rounded, decimals=2)  # every test.json value to 0.01 (None where not finite)
 
 
 def variant_stats(rows: list[dict], seed: int = 0) -> dict[str, Any]:
@@ -46,20 +45,20 @@ def variant_stats(rows: list[dict], seed: int = 0) -> dict[str, Any]:
     n = len(rows)
     safe = sum(int(r["safe"]) for r in rows)
     lo, hi = wilson(safe, n)
-    out: dict[str, Any] = {"episodes": n, "safe_episodes": safe, "safe_rate_pct": _r(100.0 * safe / n),
-                           "safe_rate_ci95_pct": [_r(lo), _r(hi)]}
+    out: dict[str, Any] = {"episodes": n, "safe_episodes": safe, "safe_rate_pct": _r2(100.0 * safe / n),
+                           "safe_rate_ci95_pct": [_r2(lo), _r2(hi)]}
     for key, col in MEANS.items():
         x = np.array([float(r[col]) for r in rows])
-        out[key] = _r(float(x.mean()))
-        out[f"{key}_ci95"] = [_r(v) for v in bootstrap_mean(x, seed=seed)]
-    out["penetration_gs_mm"] = _r(float(np.mean([float(r["ideal_penetration_mm"]) for r in rows])))
-    out["damage_gs_mm"] = _r(float(np.mean([float(r["ideal_damage_mm"]) for r in rows])))
-    out["angle_deg"] = _r(math.degrees(float(np.mean([float(r["angle_rad"]) for r in rows]))))
+        out[key] = _r2(float(x.mean()))
+        out[f"{key}_ci95"] = [_r2(v) for v in bootstrap_mean(x, seed=seed)]
+    out["penetration_gs_mm"] = _r2(float(np.mean([float(r["ideal_penetration_mm"]) for r in rows])))
+    out["damage_gs_mm"] = _r2(float(np.mean([float(r["ideal_damage_mm"]) for r in rows])))
+    out["angle_deg"] = _r2(math.degrees(float(np.mean([float(r["angle_rad"]) for r in rows]))))
     entry = np.array([float(r["entry_distance_mm"]) for r in rows])
     entry = entry[np.isfinite(entry)]  # episodes that never entered bone have none
-    out["entry_distance_mm"] = _r(float(entry.mean())) if entry.size else None
+    out["entry_distance_mm"] = _r2(float(entry.mean())) if entry.size else None
     steps = sum(int(r["steps"]) for r in rows)
-    out["intervention_rate_pct"] = _r(100.0 * sum(int(r["interventions"]) for r in rows) / steps) if steps else None
+    out["intervention_rate_pct"] = _r2(100.0 * sum(int(r["interventions"]) for r in rows) / steps) if steps else None
     return out
 
 
@@ -73,16 +72,10 @@ def write_final(checkpoint: Path, lmbda: float, path: Path) -> Path:
     return atomic_torch_save(final, path)
 
 
-def _policy_frames(run_dir: Path, default: int) -> int:
-    """The policy stage's frames (stages.json); ``default`` (the checkpoint's) without a record."""
-    path = run_dir / STAGES_FILE
-    info = json.loads(path.read_text()).get("policy") if path.is_file() else None
-    return int(info["frames"]) if info else int(default)
-
-
-def evaluate_test(cfg: DictConfig, checkpoint: Path, lmbda: float, run_dir: Path) -> dict[str, Any]:
+def evaluate_test(cfg: DictConfig, checkpoint: Path, lmbda: float, run_dir: Path,
+                  policy_frames: int | None = None) -> dict[str, Any]:
     """Write ``final.pt``, evaluate it on the test episodes into ``run_dir/test`` and ``run_dir/test.json``;
-    returns test.json's content."""
+    returns test.json's content. ``policy_frames``: the policy stage's (None: the checkpoint's own)."""
     from psp.evaluation import evaluator as ev
 
     test = episode_set(cfg, "test")
@@ -97,7 +90,7 @@ def evaluate_test(cfg: DictConfig, checkpoint: Path, lmbda: float, run_dir: Path
     report: dict[str, Any] = {
         "format": TEST_FORMAT, "episode_set": test.name, "seed": test.seed, "protocol": loaded.protocol.name,
         "train_humans": list(loaded.protocol.train_humans), "eval_humans": list(loaded.protocol.eval_humans),
-        "frames": _policy_frames(run_dir, loaded.frames), "filter_frames": loaded.frames,
+        "frames": loaded.frames if policy_frames is None else int(policy_frames), "filter_frames": loaded.frames,
         "checkpoint": FINAL_CHECKPOINT, "lmbda": float(lmbda),
         "margin": loaded.agent.filter.margin_label,
     }

@@ -88,10 +88,15 @@ def _move_aside(run_dir: Path, stages: list[str]) -> list[str]:
             target = old / f"{s}-{k}" / name
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(run_dir / name), target)
+    _drop_records(run_dir, stages)
+    return sorted({s for s, _ in found})
+
+
+def _drop_records(run_dir: Path, stages: list[str]) -> None:
+    """Remove ``stages`` from stages.json (they will run again)."""
     done = read_stages(run_dir)
     if any(s in done for s in stages):
         atomic_write_json(run_dir / STAGES_FILE, {k: v for k, v in done.items() if k not in stages})
-    return sorted({s for s, _ in found})
 
 
 def _supersede_after(run_dir: Path, stage: str) -> None:
@@ -128,17 +133,14 @@ def _train_stage(cfg: DictConfig, run_dir: Path, pipeline_dir: Path) -> dict[str
     return result
 
 
-def _end_frames(cfg: DictConfig) -> int:
-    a = cfg.algo
-    return int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
-
-
 def _trained(cfg: DictConfig, run_dir: Path, stage: str) -> bool:
     """A training stage (policy, safety) is recorded at the frames its config asks for (a resume may ask for
     more: ``algo.total_frames`` / ``stop_frames``, ``pipeline.safety.total_frames`` / ``stop_frames``)."""
     info = read_stages(run_dir).get(stage)
     stage_cfg = cfg if stage == "policy" else safety_config(cfg, run_dir)
-    return info is not None and int(info["frames"]) >= _end_frames(stage_cfg)
+    from psp.training.trainer import end_frames
+
+    return info is not None and int(info["frames"]) >= end_frames(stage_cfg)
 
 
 def _before_training(cfg: DictConfig, run_dir: Path, stage: str) -> None:
@@ -147,7 +149,7 @@ def _before_training(cfg: DictConfig, run_dir: Path, stage: str) -> None:
     the extension then leaves no stale record)."""
     if _recorded(run_dir, stage) is not None and not _trained(cfg, run_dir, stage):
         _supersede_after(run_dir, stage)
-        atomic_write_json(run_dir / STAGES_FILE, {k: v for k, v in read_stages(run_dir).items() if k != stage})
+        _drop_records(run_dir, [stage])
 
 
 def _recorded(run_dir: Path, stage: str) -> dict | None:
@@ -253,7 +255,8 @@ def test_stage(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                          "move it away first if the artefact really changed")
     if (run_dir / TEST_DIR).exists():  # an evaluation killed before its test.json: never reported, kept aside
         _move_aside(run_dir, ["test"])
-    report = evaluate_test(cfg, filter_checkpoint(cfg, run_dir), lmbda, run_dir)
+    report = evaluate_test(cfg, filter_checkpoint(cfg, run_dir), lmbda, run_dir,
+                           policy_frames=(_recorded(run_dir, "policy") or {}).get("frames"))
     _record(run_dir, "test", {"lmbda": lmbda, "file": TEST_FILE})
     return report
 

@@ -203,11 +203,12 @@ def resume_rollout(trainer, collector) -> bool:
     trainer.env.restore(rollout["env"])
     carrier = _carrier(collector)
     keys = {k for k in carrier.keys(True, True) if not (isinstance(k, tuple) and k[0] == "collector")}
-    saved_keys = {k for k in TensorDict(rollout["carrier"], batch_size=carrier.batch_size).keys(True, True)}
+    saved = TensorDict(rollout["carrier"], batch_size=carrier.batch_size)
+    saved_keys = set(saved.keys(True, True))
     if saved_keys != keys:
         raise CheckpointError(f"the checkpoint's rollout holds the keys {sorted(map(str, saved_keys))}, this run's "
                               f"collector {sorted(map(str, keys))}: resume with the run's own env config")
-    carrier.update(TensorDict(rollout["carrier"], batch_size=carrier.batch_size).to(carrier.device))
+    carrier.update(saved.to(carrier.device))
     if trainer.pose_states is not None and "pose_states" in rollout:
         trainer.pose_states.generator.set_state(rollout["pose_states"]["poses"])
         trainer.pose_states.env.restore(rollout["pose_states"]["env"])

@@ -26,20 +26,13 @@ from hydra.errors import CompactHydraException
 from omegaconf.errors import InterpolationResolutionError
 
 import psp
-from psp.training.run_folder import LOCK_NAME
+from psp.training.run_folder import is_bookkeeping
 
 DEBUG_ENV = "PSP_DEBUG"  # 1: user errors show their traceback too
 EXIT_USER_ERROR = 2  # the exit status of a refused command (argparse's for a bad command line)
-# what Hydra and the lock put into a folder before the command's own files: .hydra/, <job>.log, .lock
-BOOKKEEPING = (".hydra", LOCK_NAME)
 _OMEGACONF_TRAILER = re.compile(r"\s*(full_key:|reference_type=|object_type=)")
 # the modules whose ValueError / FileNotFoundError is a message to the user: psp's checks, the config's
 _OWN_CODE = tuple(str(Path(m.__file__).resolve().parent) + os.sep for m in (psp, omegaconf, hydra))
-
-
-def is_bookkeeping(name: str) -> bool:
-    """Whether a folder entry is Hydra's or the lock's (``.hydra``, ``*.log``, ``.lock``), not a command's result."""
-    return name in BOOKKEEPING or name.endswith(".log")
 
 
 def _raised_in_own_code(err: BaseException) -> bool:

@@ -80,6 +80,12 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
 LOCK_NAME = ".lock"
 
 
+def is_bookkeeping(name: str) -> bool:
+    """Whether a folder entry is Hydra's or the lock's (``.hydra``, ``*.log``, ``.lock``): what a folder holds
+    before a command's own files."""
+    return name in (".hydra", LOCK_NAME) or name.endswith(".log")
+
+
 class FolderBusy(RuntimeError):
     """Another process holds the folder's lock (or the folder already holds another run's files)."""
 
@@ -206,21 +212,20 @@ def read_metrics(run_dir: str | Path) -> dict[str, tuple[list[int], list[float]]
     return out
 
 
-def _metric_rows(path: Path) -> list[tuple[int, str]]:
-    """(frames, line) of each well-formed "frames,value" row of a metric file; a torn last line (a kill while
-    writing) and any other malformed line are dropped."""
+def _metric_rows(lines: list[str]) -> list[tuple[int, str]]:
+    """(frames, line) of each well-formed "frames,value" row of a metric file's ``lines``; a torn last line (a kill
+    while writing) and any other malformed line are dropped."""
     rows = []
-    with open(path, newline="") as fh:
-        for line in fh.read().splitlines():
-            parts = line.split(",")
-            if len(parts) != 2:
-                continue
-            try:
-                frames = int(float(parts[0]))
-                float(parts[1])
-            except ValueError:
-                continue
-            rows.append((frames, line))
+    for line in lines:
+        parts = line.split(",")
+        if len(parts) != 2:
+            continue
+        try:
+            frames = int(float(parts[0]))
+            float(parts[1])
+        except ValueError:
+            continue
+        rows.append((frames, line))
     return rows
 
 
@@ -233,9 +238,10 @@ def truncate_metrics(run_dir: str | Path, frames: int, drop_eval_at: bool = Fals
     removed = 0
     for f in sorted(root.rglob("*.csv")) if root.is_dir() else []:
         is_eval = f.relative_to(root).parts[0] == "eval"
-        rows = _metric_rows(f)
-        keep = [line for step, line in rows if step < frames or (step == frames and not (is_eval and drop_eval_at))]
-        n_lines = len(f.read_text().splitlines())
+        lines = f.read_text().splitlines()
+        keep = [line for step, line in _metric_rows(lines)
+                if step < frames or (step == frames and not (is_eval and drop_eval_at))]
+        n_lines = len(lines)
         if len(keep) == n_lines:
             continue
         removed += n_lines - len(keep)

@@ -95,6 +95,13 @@ def check_filter_config(safety: DictConfig) -> None:
         check_filter_value(f"safety.eval_lmbdas[{i}]", x)
 
 
+def end_frames(cfg: DictConfig) -> int:
+    """Frames at which training stops collecting: ``algo.total_frames``, or ``algo.stop_frames`` when that is set
+    and smaller (it ends collection early; the schedules still run over total_frames)."""
+    a = cfg.algo
+    return int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
+
+
 def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else float("nan")
 
@@ -217,8 +224,10 @@ class Trainer:
 
     # -- checkpoints (resume and init_from: checkpoints.restore, checkpoints.init_policy_from) --
     def save(self, metrics: dict[str, float]) -> None:
-        """Write last.pt, and best.pt when ``checkpoint.best_metric`` in ``metrics`` is the best so far."""
-        save_checkpoint(self.run_dir, "last", checkpoints.trainer_state(self))
+        """Write last.pt, and best.pt when ``checkpoint.best_metric`` in ``metrics`` is the best so far (the same
+        state, gathered once: it holds the rollout's copies, with the new best value)."""
+        state = checkpoints.trainer_state(self)
+        save_checkpoint(self.run_dir, "last", state)
         value = metrics.get(self.cfg.checkpoint.best_metric)
         if value is not None and math.isfinite(value):
             better = self.best is None or (
@@ -226,7 +235,7 @@ class Trainer:
             )
             if better:
                 self.best = float(value)
-                save_checkpoint(self.run_dir, "best", checkpoints.trainer_state(self))
+                save_checkpoint(self.run_dir, "best", {**state, "best": self.best})
 
     def check_interrupted(self) -> None:
         """Raise ``TrainingInterrupted`` when ``run`` stopped on a signal (its checkpoint is written)."""
@@ -372,10 +381,8 @@ class Trainer:
     # -- the loop --
     @property
     def end_frames(self) -> int:
-        """Frames at which ``run`` stops collecting: ``algo.total_frames``, or ``algo.stop_frames`` when that is
-        set and smaller (it ends collection early; the schedules still run over total_frames)."""
-        a = self.cfg.algo
-        return int(a.total_frames) if a.stop_frames is None else min(int(a.stop_frames), int(a.total_frames))
+        """``end_frames(self.cfg)``: where ``run`` stops collecting."""
+        return end_frames(self.cfg)
 
     def run(self, metrics_log: Metrics) -> dict[str, float]:
         """Collect and train until ``algo.total_frames`` (or ``algo.stop_frames``, ``algo.time_limit_s``),
@@ -402,6 +409,7 @@ class Trainer:
                    disable=not cfg.logger.progress_bar, desc=f"{self.protocol.name}:{self.protocol.tag}")
         t_collect = t_start = time.perf_counter()
         stop = StopSignals()
+        saved_at = None  # the batch count of the loop's latest checkpoint
         try:
             for data in collector:
                 t0 = time.perf_counter()
@@ -422,6 +430,7 @@ class Trainer:
                 if self.batches % cfg.checkpoint.every_batches == 0:
                     self.save(last)
                     self.draw_curves()
+                    saved_at = self.batches
                 bar.update(data.numel())
                 bar.set_postfix(fps=f"{m['time/frames_per_s']:.0f}", reward=f"{m['train/reward']:.3f}",
                                 safe=f"{last.get('train/safe_rate_pct', float('nan')):.0f}%",
@@ -433,8 +442,9 @@ class Trainer:
                     self.interrupted = stop.received
                     break
                 t_collect = time.perf_counter()
-            self.save(last)  # with the carrier: a resume (or a longer run) continues from here exactly
-            self.draw_curves()
+            if saved_at != self.batches:  # the last batch's checkpoint, unless the loop just wrote it
+                self.save(last)  # with the carrier: a resume (or a longer run) continues from here exactly
+                self.draw_curves()
             if stop.received is not None:  # a signal during the last batch's save: stop before what follows
                 self.interrupted = stop.received
         finally:
